@@ -1,0 +1,16 @@
+"""wiltfit: the venation-skeleton wilting model of Lu, Zhao & Guo (2009), fitted to photographs.
+
+Conventions everywhere: centimetres and degrees at public boundaries, right-handed world with +Z
+up, a leaf at rest flat in the XY plane with its base at the origin and its midvein along +X;
+images are ``(H, W, 3)`` uint8 RGB arrays, pixel ``(u, v) = (column, row)``.
+"""
+
+from importlib.metadata import PackageNotFoundError, version as _version
+
+from ._errors import WiltfitError as WiltfitError
+from .kinematics import pose as pose
+
+try:
+    __version__ = _version("wiltfit")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0+unknown"

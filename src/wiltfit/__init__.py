@@ -9,6 +9,9 @@ from importlib.metadata import PackageNotFoundError, version as _version
 
 from ._errors import WiltfitError as WiltfitError
 from .kinematics import pose as pose
+from .model import LeafModel as LeafModel
+from .outline import Outline as Outline
+from .venation import Skeleton as Skeleton, VeinSpec as VeinSpec
 
 try:
     __version__ = _version("wiltfit")

@@ -14,8 +14,9 @@ from jaxtyping import Float, Int
 
 from ._errors import WiltfitError
 from .kinematics import check_tree
+from .outline import Outline, _check_float, _check_int
 
-__all__ = ["Skeleton"]
+__all__ = ["Skeleton", "VeinSpec", "skeleton_from_veins", "pinnate", "actinodromous", "check_inside"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,3 +86,330 @@ class Skeleton:
         out = np.zeros(self.n_joints)
         out[1:] = np.linalg.norm(self.rest[1:] - self.rest[self.parent[1:]], axis=1)
         return out
+
+
+@dataclass(frozen=True)
+class VeinSpec:
+    """One vein of a venation skeleton (paper §4.2): start point, end point, segment count.
+
+    Attributes
+    ----------
+    name : str
+        Vein name, unique within a skeleton (``"midvein"``, ``"secondary_L1"``, ...).
+    start : (2,) float
+        Start point, cm, leaf frame. The first vein starts at the leaf base (the root joint);
+        a later vein is attached to the joint of its ``parent`` vein nearest to ``start``, and
+        its first segment runs from that joint.
+    end : (2,) float
+        End point, cm.
+    segments : int
+        Number of equal segments the vein is cut into (its joints, not counting the start).
+    parent : str or None
+        Name of the vein this one grows from; ``None`` only for the first vein.
+    """
+
+    name: str
+    start: tuple[float, float]
+    end: tuple[float, float]
+    segments: int
+    parent: str | None = None
+
+
+def _point(name: str, p) -> np.ndarray:
+    a = np.asarray(p)
+    if a.ndim != 1:
+        raise WiltfitError(f"{name} must be a point (x, y) in cm; got ndim {a.ndim}")
+    if a.shape != (2,):
+        raise WiltfitError(f"{name} must have shape (2,); got {a.shape}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise WiltfitError(f"{name} must hold numbers; got dtype {a.dtype}")
+    a = a.astype(float)
+    if not np.all(np.isfinite(a)):
+        raise WiltfitError(f"{name} must be finite; got {a.tolist()}")
+    return a
+
+
+def skeleton_from_veins(
+    veins: list[VeinSpec], outline: Outline | None = None
+) -> Skeleton:
+    """Build a :class:`Skeleton` from vein specs.
+
+    Parameters
+    ----------
+    veins : list of VeinSpec
+        The first is the main vein (midvein or first primary) and starts at the root joint;
+        every later vein names a ``parent`` listed before it and is attached to that vein's
+        joint nearest to its ``start``.
+    outline : Outline, optional
+        If given, every vein segment must lie inside the blade (:func:`check_inside`).
+
+    Returns
+    -------
+    Skeleton
+        Joints in vein order (root first), z = 0, cm.
+
+    Raises
+    ------
+    WiltfitError
+        If ``veins`` is empty, a name repeats, a ``parent`` is unknown or comes later, a vein
+        has fewer than one segment or zero length, or a vein leaves the outline.
+    """
+    if isinstance(veins, VeinSpec):
+        veins = [veins]
+    veins = list(veins)
+    if not veins:
+        raise WiltfitError("veins must list at least one VeinSpec")
+    names: list[str] = []
+    rest = []
+    parent: list[int] = []
+    vein_of: list[int] = []
+    joints_of: dict[str, list[int]] = {}
+    for k, spec in enumerate(veins):
+        if not isinstance(spec, VeinSpec):
+            raise WiltfitError(f"veins[{k}] must be a VeinSpec; got {type(spec).__name__}")
+        if spec.name in joints_of:
+            raise WiltfitError(f"veins[{k}].name {spec.name!r} is used twice")
+        seg = _check_int(f"veins[{k}].segments", spec.segments, 1)
+        start = _point(f"veins[{k}].start", spec.start)
+        end = _point(f"veins[{k}].end", spec.end)
+        if k == 0:
+            if spec.parent is not None:
+                raise WiltfitError(f"veins[0].parent must be None (the first vein is the root); got {spec.parent!r}")
+            rest.append(start)
+            parent.append(-1)
+            vein_of.append(0)
+            attach = 0
+            joints_of[spec.name] = [0]
+        else:
+            if spec.parent not in joints_of:
+                raise WiltfitError(
+                    f"veins[{k}].parent must name an earlier vein ({sorted(joints_of)}); got {spec.parent!r}"
+                )
+            cand = joints_of[spec.parent]
+            d = np.linalg.norm(np.asarray(rest)[cand] - start, axis=1)
+            attach = cand[int(np.argmin(d))]
+            start = rest[attach]
+            joints_of[spec.name] = [attach]
+        if np.linalg.norm(end - start) <= 1e-9 * max(1.0, np.abs(end).max()):
+            raise WiltfitError(f"veins[{k}] ({spec.name!r}) has zero length")
+        prev = attach
+        for s in range(1, seg + 1):
+            rest.append(start + (end - start) * (s / seg))
+            parent.append(prev)
+            vein_of.append(k)
+            prev = len(rest) - 1
+            joints_of[spec.name].append(prev)
+        names.append(spec.name)
+    xyz = np.zeros((len(rest), 3))
+    xyz[:, :2] = np.asarray(rest)
+    sk = Skeleton(xyz, np.array(parent, dtype=np.int64), np.array(vein_of, dtype=np.int64), tuple(names))
+    if outline is not None:
+        check_inside(sk, outline)
+    return sk
+
+
+def check_inside(skeleton: Skeleton, outline: Outline) -> None:
+    """Raise :class:`WiltfitError` naming the first vein that leaves the outline's blade."""
+    import shapely
+
+    poly = outline.shapely()
+    tol = 1e-6 * max(outline.length, 1e-300)
+    grown = poly.buffer(tol)
+    a = skeleton.rest[skeleton.parent[1:], :2]
+    b = skeleton.rest[1:, :2]
+    lines = shapely.linestrings(np.stack([a, b], axis=1))
+    ok = shapely.covers(grown, lines)
+    if not np.all(ok):
+        j = int(np.nonzero(~ok)[0][0]) + 1
+        vname = skeleton.vein_names[skeleton.vein[j]]
+        raise WiltfitError(
+            f"vein {vname!r} leaves the outline (segment to joint {j} at "
+            f"{np.round(skeleton.rest[j, :2], 3).tolist()} cm)"
+        )
+
+
+def _ray_exit(poly, origin: np.ndarray, direction: np.ndarray, far: float) -> float:
+    """Distance from ``origin`` along ``direction`` to where the ray first leaves ``poly``."""
+    import shapely
+
+    d = direction / np.linalg.norm(direction)
+    # start a hair inside so a ray from a boundary point (the base) is not cut at once
+    eps = 1e-9 * far
+    line = shapely.LineString([origin + eps * d, origin + far * d])
+    inter = poly.intersection(line)
+    best = 0.0
+    for g in getattr(inter, "geoms", [inter]):
+        if g.is_empty or g.geom_type != "LineString":
+            continue
+        c = np.asarray(g.coords)
+        if np.linalg.norm(c[0] - (origin + eps * d)) < 1e-7 * far:
+            best = max(best, float(np.linalg.norm(c[-1] - origin)))
+    return best
+
+
+def pinnate(
+    outline: Outline,
+    *,
+    midvein_segments: int = 20,
+    secondaries_per_side: int = 1,
+    secondary_segments: int = 4,
+    first: float = 0.15,
+    last: float = 0.6,
+    angle_deg: float = 50.0,
+    reach: float = 0.85,
+    ends: Float[np.ndarray, "k 2"] | None = None,
+) -> Skeleton:
+    """Pinnate venation: a midvein with secondaries attached along it on both sides.
+
+    Parameters
+    ----------
+    outline : Outline
+        The blade; the midvein follows a straight base→tip line.
+    midvein_segments : int
+        Segments of the midvein (>= 1).
+    secondaries_per_side : int
+        Secondary veins on each side (>= 0).
+    secondary_segments : int
+        Segments of each secondary (>= 1).
+    first, last : float
+        Where along the midvein (fraction of its length) the first and last secondaries attach.
+    angle_deg : float
+        Angle between each secondary and the midvein (toward the tip), degrees, in (0, 180).
+    reach : float
+        How far toward the margin a secondary runs, as a fraction of the distance from its
+        joint to the margin along its direction, in (0, 1).
+    ends : (2 * secondaries_per_side, 2) float, optional
+        Points the secondaries aim at instead of ``angle_deg`` (e.g. lobe tips), cm, in the
+        order L1, R1, L2, R2, ...; each vein runs ``reach`` of the way from its joint to its
+        point.
+
+    Returns
+    -------
+    Skeleton
+        Vein 0 is ``"midvein"``; secondaries are ``"secondary_L1"``, ``"secondary_R1"``, ...
+        (L = +Y side), numbered from the base.
+    """
+    if not isinstance(outline, Outline):
+        raise WiltfitError(f"outline must be an Outline; got {type(outline).__name__}")
+    nm = _check_int("midvein_segments", midvein_segments, 1)
+    ns = _check_int("secondaries_per_side", secondaries_per_side, 0)
+    nseg = _check_int("secondary_segments", secondary_segments, 1)
+    f0 = _check_float("first", first, 0.0, 1.0)
+    f1 = _check_float("last", last, 0.0, 1.0)
+    ang = _check_float("angle_deg", angle_deg, 0.0, 180.0, lo_open=True)
+    if ang == 180.0:
+        raise WiltfitError(f"angle_deg must be < 180; got {ang}")
+    rch = _check_float("reach", reach, 0.0, 1.0, lo_open=True)
+    if rch == 1.0:
+        raise WiltfitError(f"reach must be < 1; got {rch}")
+    base, tip = outline.base, outline.tip
+    specs = [VeinSpec("midvein", tuple(base), tuple(tip), nm)]
+    poly = outline.shapely()
+    far = 4.0 * (np.ptp(outline.polygon(), axis=0).max() + 1.0)
+    axis = (tip - base) / np.linalg.norm(tip - base)
+    normal = np.array([-axis[1], axis[0]])
+    a = np.deg2rad(ang)
+    fr = [f0] if ns == 1 else list(np.linspace(f0, f1, ns))
+    if ends is not None:
+        e = np.asarray(ends)
+        if e.ndim != 2:
+            raise WiltfitError(f"ends must be a 2-D array (k, 2); got ndim {e.ndim}")
+        if e.shape != (2 * ns, 2):
+            raise WiltfitError(f"ends must have shape ({2 * ns}, 2) for secondaries_per_side={ns}; got {e.shape}")
+        e = e.astype(float)
+    for i, f in enumerate(fr[:ns]):
+        # snap to a midvein joint so the secondary starts exactly where it attaches
+        j = max(0, min(nm, int(round(f * nm))))
+        start = base + (tip - base) * (j / nm)
+        for side, sgn in (("L", 1.0), ("R", -1.0)):
+            if ends is not None:
+                p = e[2 * i + (0 if side == "L" else 1)]
+                specs.append(VeinSpec(f"secondary_{side}{i + 1}", tuple(start), tuple(start + rch * (p - start)), nseg, "midvein"))
+                continue
+            d = np.cos(a) * axis + sgn * np.sin(a) * normal
+            dist = _ray_exit(poly, start, d, far)
+            if dist <= 0:
+                raise WiltfitError(
+                    f"secondary {side}{i + 1} cannot grow from {start.round(3).tolist()} at "
+                    f"angle_deg={ang}: it leaves the outline at once"
+                )
+            specs.append(VeinSpec(f"secondary_{side}{i + 1}", tuple(start), tuple(start + rch * dist * d), nseg, "midvein"))
+    return skeleton_from_veins(specs, outline)
+
+
+def actinodromous(
+    outline: Outline,
+    *,
+    primaries: int = 5,
+    segments: int = 10,
+    spread_deg: float = 75.0,
+    reach: float = 0.85,
+    ends: Float[np.ndarray, "k 2"] | None = None,
+) -> Skeleton:
+    """Actinodromous (palmate) venation: several primaries radiating from the base.
+
+    Parameters
+    ----------
+    outline : Outline
+        The blade. The first primary is the midvein (base → tip, ``segments`` segments).
+    primaries : int
+        Number of primary veins including the midvein, odd split evenly to the two sides
+        (>= 1).
+    segments : int
+        Segments of each primary (>= 1).
+    spread_deg : float
+        Angle from the midvein of the outermost primaries, degrees, in (0, 180).
+    reach : float
+        Fraction of the way to the margin each lateral primary runs, in (0, 1).
+    ends : (k, 2) float, optional
+        Explicit end points for the ``primaries - 1`` lateral primaries (e.g. lobe tips), cm;
+        overrides ``spread_deg``. Each end is pulled in by ``reach`` toward the base.
+
+    Returns
+    -------
+    Skeleton
+        Vein 0 is ``"midvein"``, then ``"primary_L1"``, ``"primary_R1"``, ... from the midvein
+        outward.
+    """
+    if not isinstance(outline, Outline):
+        raise WiltfitError(f"outline must be an Outline; got {type(outline).__name__}")
+    npr = _check_int("primaries", primaries, 1)
+    seg = _check_int("segments", segments, 1)
+    spread = _check_float("spread_deg", spread_deg, 0.0, 180.0, lo_open=True)
+    if spread == 180.0:
+        raise WiltfitError(f"spread_deg must be < 180; got {spread}")
+    rch = _check_float("reach", reach, 0.0, 1.0, lo_open=True)
+    if rch == 1.0:
+        raise WiltfitError(f"reach must be < 1; got {rch}")
+    base, tip = outline.base, outline.tip
+    specs = [VeinSpec("midvein", tuple(base), tuple(tip), seg)]
+    poly = outline.shapely()
+    far = 4.0 * (np.ptp(outline.polygon(), axis=0).max() + 1.0)
+    axis = (tip - base) / np.linalg.norm(tip - base)
+    normal = np.array([-axis[1], axis[0]])
+    lateral = npr - 1
+    if ends is not None:
+        e = np.asarray(ends)
+        if e.ndim != 2:
+            raise WiltfitError(f"ends must be a 2-D array (k, 2); got ndim {e.ndim}")
+        if e.shape != (lateral, 2):
+            raise WiltfitError(f"ends must have shape ({lateral}, 2) for primaries={npr}; got {e.shape}")
+        for i, p in enumerate(e.astype(float)):
+            side = "L" if (p - base) @ normal >= 0 else "R"
+            specs.append(VeinSpec(f"primary_{side}{i + 1}", tuple(base), tuple(base + rch * (p - base)), seg, "midvein"))
+        return skeleton_from_veins(specs, outline)
+    per_side = (lateral + 1) // 2
+    for i in range(per_side):
+        a = np.deg2rad(spread) * (i + 1) / per_side
+        for side, sgn in (("L", 1.0), ("R", -1.0)):
+            if len(specs) > lateral:
+                break
+            d = np.cos(a) * axis + sgn * np.sin(a) * normal
+            dist = _ray_exit(poly, base, d, far)
+            if dist <= 0:
+                raise WiltfitError(
+                    f"primary {side}{i + 1} at {np.rad2deg(a):.0f} degrees leaves the outline at "
+                    "the base; reduce spread_deg"
+                )
+            specs.append(VeinSpec(f"primary_{side}{i + 1}", tuple(base), tuple(base + rch * dist * d), seg, "midvein"))
+    return skeleton_from_veins(specs, outline)

@@ -15,7 +15,6 @@ midvein along +X and +Z up.
 
 from __future__ import annotations
 
-import functools
 
 import numpy as np
 import jax
@@ -104,7 +103,6 @@ class LeafModel:
         self.uv = uv
         self.texture = texture
         self.mesh = self._trimesh(self.vertices)
-        self._jit = jax.jit(self._deform_impl)
 
     # ------------------------------------------------------------------ constructors
 
@@ -315,15 +313,11 @@ class LeafModel:
 
     # ------------------------------------------------------------------ deformation
 
-    def _deform_impl(self, t, down):
-        P, R = pose(self.skeleton.rest, self.skeleton.parent, t, down=down)
-        return skin(P, R, self.skeleton.rest, self.vertices, self.binding.joints, self.binding.weights)
-
     def pose(
         self, t: Float[ArrayLike, " n"], *, down: Float[ArrayLike, "3"] | None = None
     ) -> tuple[Float[Array, "n 3"], Float[Array, "n 3 3"]]:
         """Posed joints ``(positions, rotations)`` for per-joint ``t`` (see :func:`wiltfit.pose`)."""
-        return pose(self.skeleton.rest, self.skeleton.parent, self._check_t(t), down=_down(down))
+        return _pose_jit(self.skeleton.rest, self.skeleton.parent, self._check_t(t), _down(down))
 
     def _check_t(self, t):
         t = jnp.asarray(t)
@@ -348,7 +342,11 @@ class LeafModel:
         down : (3,) float, optional
             Gravity in the leaf frame; default ``(0, 0, -1)``.
         """
-        return self._jit(self._check_t(t), _down(down))
+        b = self.binding
+        return _deform_jit(
+            self.skeleton.rest, self.skeleton.parent, self._check_t(t), _down(down),
+            self.vertices, b.joints, b.weights,
+        )
 
     def deform(
         self, t: Float[ArrayLike, " n"], *, down: Float[ArrayLike, "3"] | None = None
@@ -363,6 +361,21 @@ class LeafModel:
 
         visual = TextureVisuals(uv=self.uv.copy(), image=self.texture)
         return trimesh.Trimesh(vertices=vertices, faces=self.faces.copy(), visual=visual, process=False)
+
+
+# One compiled function for every model of the same sizes: the tree goes in as a traced array, so
+# pose takes its scan path (compiles in ~1-2 s and runs faster than the level-unrolled one here).
+def _pose_fn(rest, parent, t, down):
+    return pose(rest, parent, t, down=down)
+
+
+def _deform_fn(rest, parent, t, down, vertices, joints, weights):
+    P, R = pose(rest, parent, t, down=down)
+    return skin(P, R, rest, vertices, joints, weights)
+
+
+_pose_jit = jax.jit(_pose_fn)
+_deform_jit = jax.jit(_deform_fn)
 
 
 def _down(down):

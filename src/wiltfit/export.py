@@ -1,0 +1,85 @@
+"""Mesh files: PLY, OBJ (+ MTL and texture) and GLB through trimesh, UVs kept, written atomically.
+
+Every file is written to a temporary name in the target folder and renamed into place, so a
+reader never sees half a file and a failed export leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from ._errors import WiltfitError
+
+__all__ = ["save_mesh", "FORMATS"]
+
+FORMATS = (".ply", ".obj", ".glb")
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_mesh(mesh, path: str | os.PathLike) -> Path:
+    """Write a mesh to PLY, OBJ or GLB, chosen by the file suffix, with its UVs.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh or LeafModel
+        The mesh (a model's flat ``mesh`` if a :class:`wiltfit.LeafModel` is given).
+        Coordinates are written as they are (cm, +Z up).
+    path : str or path-like
+        Target file; ``.ply`` (UVs as vertex ``s, t``), ``.obj`` (with a ``.mtl`` and the
+        texture image beside it, if the mesh has one) or ``.glb`` (UVs and texture embedded).
+        The folder must exist.
+
+    Returns
+    -------
+    Path
+        The written file.
+
+    Raises
+    ------
+    WiltfitError
+        If the suffix is not one of the formats, the folder does not exist, or ``mesh`` is not
+        a mesh.
+    """
+    import trimesh
+
+    if hasattr(mesh, "mesh") and not isinstance(mesh, trimesh.Trimesh):
+        mesh = mesh.mesh
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise WiltfitError(f"mesh must be a trimesh.Trimesh or a LeafModel; got {type(mesh).__name__}")
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in FORMATS:
+        raise WiltfitError(f"path must end in one of {FORMATS}; got {p.name!r}")
+    if not p.parent.is_dir():
+        raise WiltfitError(f"path's folder does not exist: {str(p.parent)!r}")
+    if suffix == ".ply":
+        _atomic_write(p, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
+    elif suffix == ".glb":
+        _atomic_write(p, trimesh.exchange.gltf.export_glb(trimesh.Scene(mesh), include_normals=False))
+    else:
+        from trimesh.exchange.obj import export_obj
+
+        has_tex = getattr(mesh.visual, "kind", None) == "texture" and mesh.visual.uv is not None
+        if has_tex:
+            text, files = export_obj(
+                mesh, include_texture=True, return_texture=True, mtl_name=f"{p.stem}.mtl"
+            )
+            for name, data in files.items():
+                _atomic_write(p.parent / name, data)
+        else:
+            text = export_obj(mesh, include_texture=False)
+        _atomic_write(p, text.encode("utf-8"))
+    return p

@@ -92,7 +92,7 @@ class SynthCase:
 # ground truth
 
 
-def random_truth(model, rng: np.random.Generator, *, view_independent: bool = True) -> dict:
+def random_truth(model, rng: np.random.Generator) -> dict:
     """A random, plausible wilting state of ``model``: per-joint t and a placement.
 
     t grows from the base toward the tips (``t_i = a + b s_i^p`` with ``s_i`` the joint's rest
@@ -134,7 +134,10 @@ def _world_geometry(model, t, azimuth_deg, inclination_deg, roll_deg):
     down = np.asarray(gravity_in_leaf(R))
     tj = jnp.asarray(t, dtype=float)
     verts = np.asarray(model.deform_vertices(tj, down=jnp.asarray(down)))
-    P, _ = pose(np.asarray(model.rest, dtype=float), np.asarray(model.parent), tj, down=jnp.asarray(down))
+    if hasattr(model, "pose"):
+        P, _ = model.pose(tj, down=jnp.asarray(down))
+    else:
+        P, _ = pose(np.asarray(model.rest, dtype=float), np.asarray(model.parent), tj, down=jnp.asarray(down))
     return verts @ R.T, np.asarray(P) @ R.T, R
 
 
@@ -324,9 +327,12 @@ def render_view(
     if marker is not None:
         d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
         size = int(marker["size_px"])
-        quiet = max(size // 6, 2)
+        quiet = max(size // 6, 2)  # one cell of white around the marker
         tile = np.full((size + 2 * quiet,) * 2, 255, np.uint8)
         tile[quiet:quiet + size, quiet:quiet + size] = cv2.aruco.generateImageMarker(d, int(marker["id"]), size)
+        # A little optical blur, as in a real photo (hard 0/255 steps plus noise also defeat the
+        # detector's contour stage).
+        tile = cv2.GaussianBlur(tile.astype(np.float32), (0, 0), 0.7)
         u0, v0 = int(marker["corner_px"][0]) - quiet, int(marker["corner_px"][1]) - quiet
         bg[v0:v0 + tile.shape[0], u0:u0 + tile.shape[1]] = tile[..., None]
     photo = _composite(bg, rgb, cov, rng, pix_noise)
@@ -375,7 +381,7 @@ def make_case(
     px_per_cm: float | None = None,
     scan_px_per_cm: float = 20.0,
     marker: bool = False,
-    marker_cm: float = 2.0,
+    marker_cm: float = 3.0,
     stem: bool = True,
     truth: dict | None = None,
 ) -> SynthCase:
@@ -400,8 +406,9 @@ def make_case(
     image_size : (W, H)
         Photo size, px.
     px_per_cm : float, optional
-        Photo scale; default: the largest scale that fits every view of this wilted leaf in the
-        image with a margin (the same for side and top).
+        Photo scale; default: the largest scale (in steps of 1/4 px/cm) that fits both views of
+        this wilted leaf in the image with a margin, so side and top photos of a seed share it
+        (with the same ``marker`` flag: a marker needs room).
     scan_px_per_cm : float
         Scale of the flat scan, px/cm.
     marker : bool
@@ -457,7 +464,8 @@ def make_case(
     # Extent in cm of both views, so a default scale is shared by the side and top photos.
     ext_side = np.ptp(verts_w[:, [0, 2]], axis=0)
     ext_top = np.ptp(verts_w[:, [0, 1]], axis=0)
-    marker_room = (marker_cm * 1.5) if marker else 0.0
+    # Room for a marker (and its clearance from the border, which ArUco detection needs).
+    marker_room = (marker_cm * 1.3 + 2.5) if marker else 0.0
     if px_per_cm is None:
         need = np.maximum(ext_side, ext_top) + 2.0 + marker_room
         px_per_cm = float(np.floor(min(0.85 * W / need[0], 0.85 * H / need[1]) * 4) / 4)
@@ -486,8 +494,12 @@ def make_case(
     face_rgb = _face_colours(model, scan, scan_cam)
     mk = None
     if marker:
-        msize = int(round(marker_cm * s))
-        mk = {"id": 0, "size_px": msize, "corner_px": (int(0.3 * s) + 2, H - msize - int(0.3 * s) - 2)}
+        # Whole pixels per marker cell (4x4 bits + border = 6 cells) keep it crisp and detectable;
+        # the truth records the size actually drawn.
+        msize = 6 * max(int(round(marker_cm * s / 6)), 4)
+        # ArUco detection ignores candidates near the image border: keep clear of it.
+        pad = max(msize // 6, 2) + max(int(0.8 * s), 14)
+        mk = {"id": 0, "size_px": msize, "corner_px": (pad, H - msize - pad)}
     photo, mask = render_view(
         model, verts_w, cam, (H, W), face_rgb=face_rgb, rng=img_rng, stem=stem, marker=mk,
         pix_noise=3.0 + noise,
@@ -521,8 +533,15 @@ def make_case(
         truth_out["marker"] = {
             "dictionary": "DICT_4X4_50",
             "id": 0,
-            "size_cm": float(marker_cm),
-            "corners_px": [[q[0], q[1]], [q[0] + m, q[1]], [q[0] + m, q[1] + m], [q[0], q[1] + m]],
+            "size_cm": float(m / s),
+            # Outer corners (pixel edges, so half a pixel before the first marker pixel's centre),
+            # in ArUco's order: top-left, top-right, bottom-right, bottom-left.
+            "corners_px": [
+                [q[0] - 0.5, q[1] - 0.5],
+                [q[0] + m - 0.5, q[1] - 0.5],
+                [q[0] + m - 0.5, q[1] + m - 0.5],
+                [q[0] - 0.5, q[1] + m - 0.5],
+            ],
         }
     return SynthCase(
         photo=photo,

@@ -37,7 +37,7 @@ __all__ = ["LeafModel", "PRESET_MODELS"]
 PRESET_MODELS: dict[str, dict] = {
     "cucumber": dict(
         midvein_segments=20, secondaries_per_side=1, secondary_segments=4, attach=0.1,
-        reach=0.8, spacing_ratio=0.085,
+        reach=0.8, spacing_ratio=0.0848,
     ),
     "watermelon": dict(
         midvein_segments=30, secondaries_per_side=2, secondary_segments=10, attach=0.3,

@@ -372,10 +372,12 @@ def parametric(
     pts[-1] = [0.0, 0.0]
     half = pts[::-1]  # base -> tip, on +Y
     ymax = half[:, 1].max()
-    left = half * [1.0, (W / 2) * (1 + asym) / ymax]
-    right = half * [1.0, -(W / 2) * (1 - asym) / ymax]
-    left = _resample(left, n)
-    right = _resample(right, n)
+    left = _resample(half * [1.0, (1 + asym) / ymax], n)
+    right = _resample(half * [1.0, -(1 - asym) / ymax], n)
+    # exact width after resampling (a scaling across the midvein keeps the ring simple)
+    span = left[:, 1].max() - right[:, 1].min()
+    left[:, 1] *= W / span
+    right[:, 1] *= W / span
     mid = np.stack([np.linspace(0.0, L, m), np.zeros(m)], 1)
     return Outline.from_polylines(left, right, mid, name=name, to_leaf_frame=False)
 

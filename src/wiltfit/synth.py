@@ -111,7 +111,7 @@ def random_truth(model, rng: np.random.Generator) -> dict:
     s = np.clip(np.linalg.norm(rest[:, :2], axis=1) / L, 0.0, 1.0)
     m = max(int(len(model.skeleton.vein_joints(0))) - 1, 1)
     a = rng.uniform(0.0, 0.02)
-    b = rng.uniform(1.2, 3.5) / m
+    b = rng.uniform(1.5, 5.0) / m
     p = rng.uniform(0.8, 2.0)
     t = np.clip(a + b * s**p + rng.normal(0.0, 0.1 * b, n), 0.0, 0.95)
     t[0] = 0.0
@@ -186,7 +186,7 @@ def _background(rng, shape, *, light: bool) -> np.ndarray:
     H, W = shape
     if light:
         base = rng.uniform(230, 250) + rng.normal(0, 2, 3)
-        low_amp, pix = 4.0, 2.0
+        low_amp, pix = 4.0, 0.6
     else:
         base = np.array([rng.uniform(150, 200), rng.uniform(140, 185), rng.uniform(120, 170)])
         low_amp, pix = 18.0, 5.0
@@ -243,7 +243,7 @@ def render_scan(model, *, px_per_cm: float = 20.0, seed: int = 0, margin_cm: flo
     vein_layer = vein_layer * cov
     rgb = rgb * (1 - 0.7 * vein_layer[..., None]) + 0.7 * vein_layer[..., None] * _VEIN_RGB * cov[..., None]
     bg = _background(rng, (H, W), light=True)
-    img = _composite(bg, rgb, cov, rng, 1.5)
+    img = _composite(bg, rgb, cov, rng, 0.6)
     return img, cov >= 0.5, cam
 
 

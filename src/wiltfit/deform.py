@@ -12,7 +12,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._errors import WiltfitError
 
-__all__ = ["skin"]
+__all__ = ["skin", "edge_stretch"]
 
 
 def skin(
@@ -68,3 +68,28 @@ def skin(
     offset = X[:, None, :] - X0[J]  # (V, k, 3)
     moved = P[J] + jnp.einsum("vkij,vkj->vki", R[J], offset)
     return jnp.einsum("vk,vki->vi", W, moved)
+
+
+def edge_stretch(
+    rest_vertices: Float[ArrayLike, "V 3"],
+    vertices: Float[ArrayLike, "V 3"],
+    faces: Int[ArrayLike, "F 3"],
+) -> tuple[float, float]:
+    """Edge stretch of a deformed mesh: ``(max, mean)`` over edges of ``|len' / len - 1|``.
+
+    A measure of how far a deformation is from isometric (a leaf blade barely stretches); 0 for a
+    rigid motion. NumPy, outside traced code.
+    """
+    import numpy as np
+
+    from .mesh import edges_of
+
+    X0 = np.asarray(rest_vertices, dtype=float)
+    X = np.asarray(vertices, dtype=float)
+    if X0.shape != X.shape or X.ndim != 2:
+        raise WiltfitError(f"vertices must have shape {X0.shape}; got {X.shape}")
+    e = edges_of(np.asarray(faces))
+    l0 = np.linalg.norm(X0[e[:, 0]] - X0[e[:, 1]], axis=1)
+    l1 = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1)
+    s = np.abs(l1 / l0 - 1.0)
+    return float(s.max()), float(s.mean())

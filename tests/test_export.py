@@ -1,0 +1,89 @@
+"""Mesh export keeps vertices, faces and UVs in PLY, OBJ and GLB, writes atomically, and rejects
+bad paths; the 3D figure shows the mesh and its skeleton."""
+
+import os
+
+import numpy as np
+import pytest
+import trimesh
+
+from wiltfit import LeafModel, WiltfitError
+from wiltfit.export import save_mesh
+
+
+@pytest.fixture(scope="module")
+def wilted():
+    m = LeafModel.from_preset("watermelon", length_cm=10.0)
+    t = np.linspace(0.0, 0.3, m.n_joints)
+    return m, m.deform(t)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".glb"])
+def test_round_trip_keeps_vertices_faces_and_uvs(wilted, tmp_path, suffix):
+    m, mesh = wilted
+    p = save_mesh(mesh, tmp_path / f"leaf{suffix}")
+    assert p.exists()
+    back = trimesh.load(p, process=False, force="mesh")
+    np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-6)
+    np.testing.assert_array_equal(back.faces, mesh.faces)
+    np.testing.assert_allclose(back.visual.uv, m.uv, atol=1e-6)
+    # nothing temporary left behind
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+def test_glb_embeds_the_texture(wilted, tmp_path):
+    m, mesh = wilted
+    back = trimesh.load(save_mesh(mesh, tmp_path / "leaf.glb"), process=False, force="mesh")
+    img = back.visual.material.baseColorTexture
+    assert img is not None and img.size == m.texture.size
+
+
+def test_a_model_saves_its_rest_mesh(wilted, tmp_path):
+    m, _ = wilted
+    back = trimesh.load(save_mesh(m, tmp_path / "flat.ply"), process=False, force="mesh")
+    np.testing.assert_allclose(back.vertices, m.vertices, atol=1e-6)
+
+
+def test_failed_write_leaves_no_file(wilted, tmp_path, monkeypatch):
+    import wiltfit.export as ex
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(ex.os, "replace", boom)
+    with pytest.raises(RuntimeError):
+        save_mesh(wilted[1], tmp_path / "leaf.glb")
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (lambda tmp, mesh: (mesh, tmp / "leaf.stl"), "path must end"),
+        (lambda tmp, mesh: (mesh, tmp / "missing" / "leaf.ply"), "folder does not exist"),
+        (lambda tmp, mesh: (np.zeros((3, 3)), tmp / "leaf.ply"), "mesh must be"),
+    ],
+)
+def test_save_mesh_rejects_bad_input(wilted, tmp_path, args, match):
+    with pytest.raises(WiltfitError, match=match):
+        save_mesh(*args(tmp_path, wilted[1]))
+
+
+def test_plot_leaf_draws_mesh_and_skeleton(wilted):
+    import matplotlib.pyplot as plt
+
+    from wiltfit.plotting import plot_leaf
+
+    m, mesh = wilted
+    ax = plot_leaf(m, t=np.full(m.n_joints, 0.2))
+    assert ax.name == "3d"
+    ax.figure.canvas.draw()
+    polys = [c for c in ax.collections if c.__class__.__name__ == "Poly3DCollection"]
+    lines = [c for c in ax.collections if c.__class__.__name__ == "Line3DCollection"]
+    assert len(polys) == 1 and len(polys[0].get_paths()) == len(m.faces)
+    assert len(lines) == 1 and len(lines[0].get_segments()) == m.n_joints - 1
+    ax2 = plot_leaf(mesh, skeleton=False)
+    assert not [c for c in ax2.collections if c.__class__.__name__ == "Line3DCollection"]
+    with pytest.raises(WiltfitError, match="mesh_or_model"):
+        plot_leaf("leaf")
+    plt.close("all")

@@ -1,0 +1,278 @@
+"""``wiltfit fit``: fit the wilting model to one photo and write the 3D leaf and its traits.
+
+::
+
+    wiltfit fit PHOTO --template SCAN --template-px-per-cm F [--template-base U,V --template-tip U,V]
+                      --px-per-cm F [--base U,V] [--view side|top] --out DIR
+    wiltfit fit PHOTO --leaf PRESET --length-cm F --px-per-cm F [--base U,V] [--view side|top] --out DIR
+
+Writes ``DIR/fit.json`` (traits, IoU, per-joint t, converged flag, pose, standard errors, ...),
+``DIR/overlay.png`` and ``DIR/leaf.glb`` (the fitted leaf, cm, +Z up). Everything is written into
+a temporary folder beside DIR and renamed into place at the end, so DIR is either complete or
+untouched. Bad input, or a photo whose silhouette the leaf cannot explain, exits with status 2
+and one line on stderr.
+
+Compiled solvers are kept in JAX's persistent compilation cache (``$WILTFIT_CACHE_DIR``, else
+``$XDG_CACHE_HOME/wiltfit/jax`` or ``~/.cache/wiltfit/jax``), so a second run starts faster.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+
+log = logging.getLogger("wiltfit")
+
+#: The files ``wiltfit fit`` writes into DIR.
+OUTPUTS = ("fit.json", "overlay.png", "leaf.glb")
+
+
+def _one_line_error(parser: argparse.ArgumentParser):
+    """argparse's errors as one line on stderr and exit status 2 (no usage block)."""
+
+    def error(message: str):
+        msg = " ".join(str(message).split())
+        sys.stderr.write(f"{parser.prog}: error: {msg} (see --help)\n")
+        raise SystemExit(2)
+
+    return error
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "fit",
+        help="fit the wilting model to a photo: 3D leaf, traits, overlay",
+        description=(
+            "Fit per-joint wilting t and the leaf's pose to the silhouette in PHOTO, given a "
+            "template of the same leaf: its flat top-view scan (--template) or a preset with a "
+            "length (--leaf, --length-cm). A side view looks along +Y (image right +X, image up "
+            "+Z); a top view and a scan look along -Z (image right +X, image up +Y)."
+        ),
+    )
+    p.add_argument("photo", metavar="PHOTO", help="photo of the wilted leaf (RGB image file)")
+    tpl = p.add_argument_group("template (a scan, or a preset with a length)")
+    tpl.add_argument("--template", metavar="SCAN", help="flat top-view image of the leaf")
+    tpl.add_argument("--template-px-per-cm", type=float, metavar="F", help="scale of SCAN, px/cm")
+    tpl.add_argument("--template-base", metavar="U,V", help="leaf base pixel in SCAN (found when absent)")
+    tpl.add_argument("--template-tip", metavar="U,V", help="leaf tip pixel in SCAN (found when absent)")
+    tpl.add_argument("--leaf", metavar="PRESET", help="leaf preset instead of a scan (cucumber, watermelon)")
+    tpl.add_argument("--length-cm", type=float, metavar="F", help="leaf length for --leaf, cm")
+    p.add_argument("--px-per-cm", type=float, required=True, metavar="F", help="scale of PHOTO, px/cm")
+    p.add_argument("--base", metavar="U,V", help="leaf base pixel in PHOTO (found when absent)")
+    p.add_argument("--view", choices=("side", "top"), default="side", help="view of PHOTO")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--solver", default="levenberg-marquardt",
+        help="least-squares solver: levenberg-marquardt (default), dogleg, gauss-newton, bfgs",
+    )
+    p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    p.error = _one_line_error(p)
+    p.set_defaults(func=run)
+
+
+def _pixel(text: str | None, name: str):
+    from .._errors import WiltfitError
+
+    if text is None:
+        return None
+    try:
+        u, v = (float(x) for x in text.split(","))
+    except ValueError:
+        raise WiltfitError(f"{name} must be a pixel U,V (column,row); got {text!r}") from None
+    if not (u == u and v == v) or abs(u) == float("inf") or abs(v) == float("inf"):
+        raise WiltfitError(f"{name} must be finite; got {text!r}")
+    return (u, v)
+
+
+def _positive(x, name: str) -> float:
+    from .._errors import WiltfitError
+
+    if x is None or not (x > 0 and x != float("inf")):
+        raise WiltfitError(f"{name} must be a positive number; got {x!r}")
+    return float(x)
+
+
+def cache_dir() -> str:
+    """Folder of the persistent JAX compilation cache used by the command line."""
+    env = os.environ.get("WILTFIT_CACHE_DIR")
+    if env:
+        return env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "wiltfit", "jax")
+
+
+def _enable_cache() -> None:
+    import jax
+
+    path = cache_dir()
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:  # an unwritable cache only costs time
+        log.debug("compilation cache disabled: %s", e)
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
+    # Cache every compile: the solver's are the slow ones, but even small ones add up.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _check_out(out) -> None:
+    from pathlib import Path
+
+    from .._errors import WiltfitError
+
+    d = Path(out)
+    if d.exists():
+        if not d.is_dir():
+            raise WiltfitError(f"--out {d} exists and is not a folder")
+        other = sorted(p.name for p in d.iterdir() if p.name not in OUTPUTS)
+        if other:
+            raise WiltfitError(
+                f"--out {d} holds other files ({', '.join(other[:3])}); choose an empty or new folder"
+            )
+    parent = d.resolve().parent
+    if not parent.is_dir():
+        raise WiltfitError(f"the folder above --out does not exist: {parent}")
+    if not os.access(parent, os.W_OK):
+        raise WiltfitError(f"cannot write into {parent} (for --out {d})")
+
+
+def _finite(x):
+    """JSON-safe copy: non-finite floats (e.g. the standard error of an unidentified
+    parameter) become null."""
+    import math
+
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _target_mask(res, photo, base, view):
+    """The silhouette the fit saw, for the overlay."""
+    for name in ("target_masks", "targets_masks", "silhouettes"):
+        ms = getattr(res, name, None)
+        if ms:
+            m = ms[0]
+            return getattr(m, "mask", m)
+    m = getattr(res, "target_mask", None)
+    if m is not None:
+        return getattr(m, "mask", m)
+    from ..segmentation import segment_leaf
+
+    return segment_leaf(photo, seed=base)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import shutil
+    import tempfile
+    import time
+    from pathlib import Path
+
+    from .._errors import WiltfitError
+
+    # ---- cheap checks first: a mistake costs no JAX start-up
+    if (args.template is None) == (args.leaf is None):
+        raise WiltfitError("give either --template SCAN (with --template-px-per-cm) or --leaf PRESET (with --length-cm)")
+    if args.template is not None:
+        tpx = _positive(args.template_px_per_cm, "--template-px-per-cm")
+        tbase = _pixel(args.template_base, "--template-base")
+        ttip = _pixel(args.template_tip, "--template-tip")
+        if args.length_cm is not None:
+            raise WiltfitError("--length-cm goes with --leaf; a scan's length comes from --template-px-per-cm")
+    else:
+        length = _positive(args.length_cm, "--length-cm")
+        if args.template_px_per_cm is not None or args.template_base or args.template_tip:
+            raise WiltfitError("--template-px-per-cm/--template-base/--template-tip go with --template, not --leaf")
+    px = _positive(args.px_per_cm, "--px-per-cm")
+    base = _pixel(args.base, "--base")
+    _check_out(args.out)
+
+    from ..images import load_image
+
+    photo = load_image(args.photo)
+    H, W = photo.shape[:2]
+    if base is not None and not (0 <= base[0] < W and 0 <= base[1] < H):
+        raise WiltfitError(f"--base {args.base} lies outside the photo ({W}x{H} px)")
+    if args.template is not None:
+        scan = load_image(args.template)
+        for nm, p in (("--template-base", tbase), ("--template-tip", ttip)):
+            if p is not None and not (0 <= p[0] < scan.shape[1] and 0 <= p[1] < scan.shape[0]):
+                raise WiltfitError(f"{nm} {p[0]:g},{p[1]:g} lies outside the scan ({scan.shape[1]}x{scan.shape[0]} px)")
+
+    # ---- JAX from here on
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    logging.getLogger("jax").setLevel(logging.WARNING)
+    if not args.no_cache:
+        _enable_cache()
+
+    from ..fit import fit_photo
+    from ..model import LeafModel
+
+    if args.template is not None:
+        template = LeafModel.from_scan(scan, px_per_cm=tpx, base=tbase, tip=ttip)
+        template_desc = {"scan": str(args.template), "px_per_cm": tpx}
+    else:
+        template = LeafModel.from_preset(args.leaf, length_cm=length)
+        template_desc = {"preset": args.leaf, "length_cm": length}
+
+    t0 = time.perf_counter()
+    res = fit_photo(photo, template=template, px_per_cm=px, base=base, view=args.view, solver=args.solver)
+    seconds = time.perf_counter() - t0
+    if not res.converged:
+        raise WiltfitError(f"the fit did not converge ({res.message or res.result}); nothing written")
+    if res.traits is None:
+        raise WiltfitError("the fit produced no finite leaf shape; nothing written")
+
+    summary = res.as_dict()
+    from .. import __version__
+
+    summary.update(
+        {
+            "photo": str(args.photo),
+            "view": args.view,
+            "px_per_cm": px,
+            "base_px_given": list(base) if base is not None else None,
+            "template": template_desc,
+            "fit_seconds": seconds,
+            "wiltfit_version": __version__,
+            "units": "cm, degrees; world +Z up, leaf base at the origin",
+        }
+    )
+
+    from ..export import save_mesh
+    from ..overlay import plot_fit_overlay
+
+    out = Path(args.out)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.resolve().parent))
+    try:
+        (tmp / "fit.json").write_text(json.dumps(_finite(summary), indent=1, allow_nan=False) + "\n")
+        target = _target_mask(res, photo, base, args.view)
+        fitted = res.masks[0] if getattr(res, "masks", None) else None
+        traits = res.traits
+        title = (
+            f"IoU {res.iou:.3f}   tip drop {traits.tip_drop_cm:.2f} cm   droop {traits.droop_angle_deg:.1f}°   "
+            f"projected area {traits.projected_area_cm2:.1f} cm² ({100 * traits.projected_area_ratio:.0f}% of flat)"
+        )
+        plot_fit_overlay(photo, target, fitted, mesh3d=res.mesh, path=tmp / "overlay.png", title=title)
+        save_mesh(res.mesh, tmp / "leaf.glb")
+        tmp.chmod(0o755)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info(
+        "%s: IoU %.3f, tip drop %.2f cm, droop %.1f deg, projected area %.1f cm2 (%.0f s)",
+        out, res.iou, traits.tip_drop_cm, traits.droop_angle_deg, traits.projected_area_cm2, seconds,
+    )
+    return 0

@@ -1,0 +1,199 @@
+"""`wiltfit fit` and `wiltfit synth` on the command line: outputs per the contract, exit status 2
+with one line on bad input, nothing half-written."""
+
+import json
+
+import numpy as np
+import pytest
+
+from wiltfit.cli import main
+
+FIT_KEYS = {"traits", "iou", "t", "converged"}
+TRAIT_KEYS = {"tip_drop_cm", "droop_angle_deg", "projected_area_cm2"}
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory, monkeypatch):
+    """Keep the CLI's compilation cache out of the user's home, and JAX's config as it was."""
+    import jax
+
+    monkeypatch.setenv("WILTFIT_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax-cache"))
+    before = jax.config.jax_compilation_cache_dir
+    yield
+    jax.config.update("jax_compilation_cache_dir", before)
+
+
+@pytest.fixture(scope="module")
+def case_dir(tmp_path_factory):
+    """A synthetic side-view case written by `wiltfit synth --single`."""
+    d = tmp_path_factory.mktemp("synth") / "case"
+    rc = main(["-q", "synth", "--out", str(d), "--single", "--n", "1", "--seed", "5", "--size", "200,160"])
+    assert rc == 0
+    return d
+
+
+def _run(argv) -> int:
+    """`wiltfit ARGV` in this process; argparse's own errors exit through SystemExit."""
+    try:
+        return main(argv)
+    except SystemExit as e:
+        return int(e.code)
+
+
+def _truth(d):
+    return json.loads((d / "truth.json").read_text())
+
+
+def _fit_argv(d, out, **over):
+    tr = _truth(d)
+    argv = {
+        "photo": str(d / "photo.png"),
+        "--template": str(d / "scan.png"),
+        "--template-px-per-cm": str(tr["scan_px_per_cm"]),
+        "--template-base": "{},{}".format(*tr["scan_base_px"]),
+        "--template-tip": "{},{}".format(*tr["scan_tip_px"]),
+        "--px-per-cm": str(tr["px_per_cm"]),
+        "--view": "side",
+        "--out": str(out),
+    }
+    argv.update(over)
+    flat = ["-q", "fit", argv.pop("photo")]
+    for k, v in argv.items():
+        if v is not None:
+            flat += [k, v]
+    return flat
+
+
+def _assert_one_line_error(capsys, rc, *words):
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert err and "\n" not in err, err
+    assert "Traceback" not in err
+    for w in words:
+        assert w in err, err
+
+
+def test_synth_writes_a_complete_case(case_dir):
+    names = {p.name for p in case_dir.iterdir()}
+    assert {"photo.png", "scan.png", "mask.png", "truth.json"} <= names
+    assert not [n for n in names if n.startswith(".")]
+    tr = _truth(case_dir)
+    assert len(tr["t"]) == len(tr["joints_world"]) and tr["view"] == "side"
+
+
+@pytest.mark.parametrize(
+    "over, words",
+    [
+        ({"--template": None, "--template-px-per-cm": None, "--template-base": None, "--template-tip": None}, ["--template", "--leaf"]),
+        ({"--leaf": "cucumber"}, ["either"]),
+        ({"--px-per-cm": "-3"}, ["--px-per-cm"]),
+        ({"--template-px-per-cm": "0"}, ["--template-px-per-cm"]),
+        ({"--base": "12"}, ["--base"]),
+        ({"--base": "5000,10"}, ["--base", "outside"]),
+        ({"--template-tip": "9999,1"}, ["--template-tip", "outside"]),
+        ({"--view": "front"}, ["--view"]),
+        ({"--px-per-cm": None}, ["--px-per-cm"]),
+    ],
+)
+def test_bad_arguments_exit_2_with_one_line(case_dir, tmp_path, capsys, over, words):
+    out = tmp_path / "out"
+    rc = _run(_fit_argv(case_dir, out, **over))
+    _assert_one_line_error(capsys, rc, *words)
+    assert not out.exists()
+    assert not list(tmp_path.iterdir())
+
+
+def test_unreadable_photo_exits_2(case_dir, tmp_path, capsys):
+    bad = tmp_path / "photo.png"
+    bad.write_bytes(b"not an image")
+    argv = _fit_argv(case_dir, tmp_path / "out")
+    argv[2] = str(bad)
+    _assert_one_line_error(capsys, main(argv), "photo.png")
+    assert not (tmp_path / "out").exists()
+
+
+def test_out_folder_with_other_files_is_refused(case_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    _assert_one_line_error(capsys, main(_fit_argv(case_dir, out)), "--out")
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+
+
+@pytest.fixture(scope="module")
+def fitted(case_dir, tmp_path_factory):
+    """One `wiltfit fit` run on the synthetic case with its scan as the template."""
+    import os
+
+    import wiltfit.fit
+
+    if not hasattr(wiltfit.fit, "fit_photo"):  # pragma: no cover - until the fit lands
+        pytest.skip("wiltfit.fit.fit_photo is not in this checkout yet")
+    out = tmp_path_factory.mktemp("fit") / "result"
+    os.environ["WILTFIT_CACHE_DIR"] = str(tmp_path_factory.getbasetemp() / "jax-cache")
+    rc = main(_fit_argv(case_dir, out))
+    return rc, out
+
+
+def test_fit_writes_the_contracted_outputs(fitted, case_dir):
+    rc, out = fitted
+    assert rc == 0
+    assert sorted(p.name for p in out.iterdir()) == ["fit.json", "leaf.glb", "overlay.png"]
+    res = json.loads((out / "fit.json").read_text())
+    assert FIT_KEYS <= set(res) and TRAIT_KEYS <= set(res["traits"])
+    assert res["converged"] is True
+    assert all(np.isfinite(res["traits"][k]) for k in TRAIT_KEYS)
+    assert len(res["t"]) >= 2 and all(0.0 <= x <= 1.0 for x in res["t"])
+    assert res["iou"] >= 0.9
+
+
+def test_fit_traits_are_near_the_truth(fitted, case_dir):
+    _, out = fitted
+    res, tr = json.loads((out / "fit.json").read_text()), _truth(case_dir)
+    L = tr["length_cm"]
+    # Loose bounds: the accuracy targets are tested on the library's fit; here the CLI must
+    # carry the numbers through, not garble them.
+    assert abs(res["traits"]["tip_drop_cm"] - tr["traits"]["tip_drop_cm"]) < 0.1 * L
+    assert res["traits"]["projected_area_cm2"] == pytest.approx(tr["traits"]["projected_area_cm2"], rel=0.15)
+
+
+def test_fit_outputs_are_readable(fitted):
+    import trimesh
+    from PIL import Image
+
+    _, out = fitted
+    with Image.open(out / "overlay.png") as im:
+        assert im.size[0] > 200 and im.size[1] > 100
+    mesh = trimesh.load(out / "leaf.glb", force="mesh")
+    assert len(mesh.faces) > 50 and np.all(np.isfinite(mesh.vertices))
+
+
+def test_second_run_replaces_the_outputs_and_uses_the_cache(fitted, case_dir, tmp_path_factory):
+    import os
+
+    rc, out = fitted
+    cache = tmp_path_factory.getbasetemp() / "jax-cache"
+    assert rc == 0 and cache.is_dir() and any(cache.iterdir())
+    before = (out / "fit.json").stat().st_mtime_ns
+    os.environ["WILTFIT_CACHE_DIR"] = str(cache)
+    assert main(_fit_argv(case_dir, out)) == 0
+    assert (out / "fit.json").stat().st_mtime_ns != before
+    assert sorted(p.name for p in out.iterdir()) == ["fit.json", "leaf.glb", "overlay.png"]
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_photo_without_the_leaf_exits_2_and_writes_nothing(fitted, case_dir, tmp_path, capsys):
+    import cv2
+
+    # A green square where the leaf should be: a silhouette this leaf cannot explain.
+    rng = np.random.default_rng(0)
+    img = np.clip(rng.normal(170, 6, (160, 200, 3)), 0, 255).astype(np.uint8)
+    img[30:130, 40:140] = (60, 140, 50)
+    bad = tmp_path / "square.png"
+    cv2.imwrite(str(bad), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    out = tmp_path / "out"
+    argv = _fit_argv(case_dir, out, **{"--base": "40,80"})
+    argv[2] = str(bad)
+    _assert_one_line_error(capsys, main(argv), "converge")
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["square.png"]

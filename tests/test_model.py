@@ -191,3 +191,19 @@ def test_from_scan_maps_uvs_to_the_scan_pixels(monkeypatch, rng):
     np.testing.assert_array_equal(tex[..., :3], image)
     d = m.deform(np.full(m.n_joints, 0.1))
     np.testing.assert_array_equal(d.visual.uv, uv)
+
+
+def test_from_scan_uvs_land_on_the_leaf_in_a_rendered_scan():
+    from scipy.ndimage import binary_dilation
+
+    from wiltfit.synth import render_scan
+
+    src = LeafModel.from_preset("cucumber", length_cm=8.0)
+    scan, mask, _ = render_scan(src, px_per_cm=16.0)
+    m = LeafModel.from_scan(scan, px_per_cm=16.0)
+    H, W = mask.shape
+    uv = m.mesh.visual.uv
+    u = np.clip(np.round(uv[:, 0] * W - 0.5).astype(int), 0, W - 1)
+    v = np.clip(np.round((1 - uv[:, 1]) * H - 0.5).astype(int), 0, H - 1)
+    assert binary_dilation(mask, iterations=2)[v, u].all()
+    assert m.flat_area_cm2 == pytest.approx(src.flat_area_cm2, rel=0.05)

@@ -197,3 +197,52 @@ def test_photo_without_the_leaf_exits_2_and_writes_nothing(fitted, case_dir, tmp
     _assert_one_line_error(capsys, main(argv), "converge")
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["square.png"]
+
+
+
+def test_overlay_figure_is_written_atomically(case_dir, tmp_path):
+    import cv2
+    import trimesh
+    from PIL import Image
+
+    from wiltfit.overlay import outline_from_mask, plot_fit_overlay
+
+    photo = cv2.cvtColor(cv2.imread(str(case_dir / "photo.png")), cv2.COLOR_BGR2RGB)
+    mask = cv2.imread(str(case_dir / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    outline = outline_from_mask(mask)
+    assert outline and all(c.shape[1] == 2 for c in outline)
+    # The outline traces the mask: every outline pixel is a mask pixel.
+    for c in outline:
+        u, v = c.astype(int).T
+        assert mask[v, u].all()
+    mesh = trimesh.creation.box((10.0, 6.0, 0.1))
+    fig = plot_fit_overlay(photo, mask, mask, mesh3d=mesh, path=tmp_path / "o.png", title="t")
+    assert len(fig.axes) == 3
+    assert [p.name for p in tmp_path.iterdir()] == ["o.png"]
+    with Image.open(tmp_path / "o.png") as im:
+        assert im.size[0] > im.size[1] > 100
+    assert len(plot_fit_overlay(photo, mask, outline).axes) == 2
+
+
+@pytest.mark.parametrize(
+    "which, word",
+    [("photo", "photo"), ("mask", "target_mask"), ("outline", "fitted_outline_px"), ("path", "folder")],
+)
+def test_overlay_bad_input_raises_naming_it(case_dir, tmp_path, which, word):
+    import cv2
+
+    from wiltfit import WiltfitError
+    from wiltfit.overlay import plot_fit_overlay
+
+    photo = cv2.cvtColor(cv2.imread(str(case_dir / "photo.png")), cv2.COLOR_BGR2RGB)
+    mask = cv2.imread(str(case_dir / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    args = dict(photo=photo, target_mask=mask, fitted_outline_px=mask, path=None)
+    bad = {
+        "photo": photo[..., 0],
+        "mask": mask[:10],
+        "outline": np.zeros((5, 3)),
+        "path": tmp_path / "missing" / "o.png",
+    }
+    args["photo" if which == "photo" else {"mask": "target_mask", "outline": "fitted_outline_px", "path": "path"}[which]] = bad[which]
+    with pytest.raises(WiltfitError, match=word):
+        plot_fit_overlay(**args)

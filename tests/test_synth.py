@@ -156,3 +156,20 @@ def test_saved_case_round_trips(tmp_path, side):
 def test_bad_arguments_raise_naming_the_problem(model, kw, word):
     with pytest.raises(WiltfitError, match=word):
         make_case(0, model=model, **kw)
+
+
+def test_committed_demo_case_is_what_the_generator_makes(model):
+    """data_synthetic/demo matches `wiltfit synth --seed 1 --size 240,180` (its README command)."""
+    from pathlib import Path
+
+    import cv2
+
+    d = Path(__file__).resolve().parent.parent / "data_synthetic" / "demo"
+    truth = json.loads((d / "truth.json").read_text())
+    c = make_case(1, view="side", model=model, image_size=(240, 180))
+    assert np.allclose(truth["t"], c.truth["t"], atol=1e-9)
+    assert truth["pose"] == pytest.approx(c.truth["pose"])
+    assert truth["px_per_cm"] == c.px_per_cm and np.allclose(truth["base_px"], c.base_px)
+    mask = cv2.imread(str(d / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    iou = (mask & c.mask).sum() / (mask | c.mask).sum()
+    assert iou > 0.99

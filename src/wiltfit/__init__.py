@@ -11,6 +11,7 @@ from ._errors import WiltfitError as WiltfitError
 from .kinematics import pose as pose
 from .model import LeafModel as LeafModel
 from .outline import Outline as Outline
+from .traits import LeafTraits as LeafTraits, leaf_traits as leaf_traits
 from .venation import Skeleton as Skeleton, VeinSpec as VeinSpec
 
 try:

@@ -145,3 +145,23 @@ def test_bad_vertices_raise_naming_the_problem(model, bad, word):
 def test_bad_joints_raise(model):
     with pytest.raises(WiltfitError, match="joints"):
         leaf_traits(np.asarray(model.mesh.vertices), model, joints=np.zeros((3, 3)))
+
+
+def test_a_wilted_leaf_model_agrees_with_and_without_joints():
+    from wiltfit import LeafModel
+
+    m = LeafModel.from_preset("cucumber", length_cm=10.0)
+    flat = leaf_traits(np.asarray(m.mesh.vertices), m)
+    assert flat.projected_area_ratio == pytest.approx(1.0, abs=1e-6)
+    s = np.linalg.norm(m.rest[:, :2], axis=1) / m.length_cm
+    t = 0.12 * s**1.5
+    v = np.asarray(m.deform_vertices(t))
+    P, _ = m.pose(t)
+    a, b = leaf_traits(v, m), leaf_traits(v, m, joints=np.asarray(P))
+    assert a.tip_drop_cm > 0.5 and 0 < a.projected_area_ratio < 1
+    assert a.tip_drop_cm == pytest.approx(b.tip_drop_cm, abs=0.05)
+    assert a.droop_angle_deg == pytest.approx(b.droop_angle_deg, abs=0.5)
+    # Wilting more droops more, everywhere.
+    c = leaf_traits(np.asarray(m.deform_vertices(2 * t)), m)
+    assert c.tip_drop_cm > a.tip_drop_cm and c.projected_area_cm2 < a.projected_area_cm2
+    assert all(c.vein_droop_deg[k] > a.vein_droop_deg[k] for k in a.vein_droop_deg)

@@ -1,0 +1,619 @@
+"""Leaf templates from flat scans (paper §4.1, "from a scanned image").
+
+:func:`template_from_scan` turns a flat top-view scan (or photo) of one leaf into an
+:class:`~wiltfit.outline.Outline` in the leaf frame: the leaf is segmented, its base and tip are
+found (or given as pixels), the petiole is cut off at the base, the boundary is split at base and
+tip into the two boundary curves and resampled into feature points, a midvein is traced midway
+between them, and a venation type is chosen.
+
+Frames. A flat scan looks along −Z: image right is +X and image *up* is +Y, so a scan pixel
+``(u, v)`` maps to view coordinates ``(u, −v) / px_per_cm`` (cm). The leaf frame is that view
+turned and moved (a rigid motion, no mirror) so the base is at the origin and the tip on +X; the
+leaf's left (+Y) is then the side that lies counter-clockwise of the base→tip direction in the
+view, i.e. on the left of an observer looking along the midvein from base to tip at the scan.
+
+How the base and tip are found. The leaf's axis is its axis of mirror symmetry (the line that
+maximises the IoU of the mask with its own reflection). Of the two ends of the leaf on that axis,
+the base is (1) the end sitting in a notch (the sinus of a cordate or lobed leaf), else (2) the
+end carrying a thin stalk (the petiole), else (3) the blunter end: leaf tips are acute or
+acuminate more often than bases. The tip is the point of the leaf farthest from the base.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from jaxtyping import Bool, Float, UInt8
+
+from ._errors import WiltfitError
+from .images import load_image
+from .outline import Outline
+
+__all__ = ["ScanTemplate", "template_from_scan", "find_base_tip", "VENATIONS"]
+
+VENATIONS = ("pinnate", "actinodromous")
+
+# A leaf whose area is below this fraction of its convex hull is lobed (palmate/lobed leaves
+# are actinodromous); entire elliptic to ovate blades score 0.93-0.99.
+_LOBED_SOLIDITY = 0.88
+# An axis end is a sinus (notch) if it lies this far (fraction of the leaf length) inside the
+# convex hull.
+_SINUS_DEPTH = 0.03
+
+
+@dataclass(frozen=True, eq=False)
+class ScanTemplate:
+    """A leaf template made from a flat scan.
+
+    Attributes
+    ----------
+    outline : Outline
+        The blade in the leaf frame, cm: base at the origin, tip on +X, left (+Y) and right (−Y)
+        boundary curves base→tip, and the midvein.
+    image : (H, W, 3) uint8
+        The RGB scan (the texture for the mesh).
+    mask : (H, W) bool
+        The blade in the scan (the petiole, if any, cut off at the base): what ``outline``
+        traces.
+    leaf_mask : (H, W) bool
+        The whole leaf as segmented, petiole included.
+    venation : {"pinnate", "actinodromous"}
+        Venation type for the skeleton generator.
+    venation_kw : dict
+        Suggested keyword arguments for that generator: for actinodromous leaves ``ends``, the
+        lateral primaries' end points (cm, leaf frame; lobe tips, each visible from the base so
+        the vein stays on the blade) and ``primaries``; empty for pinnate leaves.
+    base_px, tip_px : (2,) float
+        Base (petiole junction) and tip in the scan, ``(u, v)`` px.
+    px_per_cm : float
+        Scan scale.
+    petiole_px : (k, 2) float
+        The petiole's centre line from the base outward, ``(u, v)`` px (empty if none found).
+    """
+
+    outline: Outline
+    image: UInt8[np.ndarray, "H W 3"]
+    mask: Bool[np.ndarray, "H W"]
+    leaf_mask: Bool[np.ndarray, "H W"]
+    venation: str
+    base_px: Float[np.ndarray, "2"]
+    tip_px: Float[np.ndarray, "2"]
+    px_per_cm: float
+    petiole_px: Float[np.ndarray, "k 2"] = field(default_factory=lambda: np.zeros((0, 2)))
+    venation_kw: dict = field(default_factory=dict)
+
+    @property
+    def _rot(self) -> np.ndarray:
+        d = (self.tip_px - self.base_px) * np.array([1.0, -1.0])
+        c, s = d / np.linalg.norm(d)
+        return np.array([[c, s], [-s, c]])  # view → leaf frame
+
+    def pixel_to_leaf(self, uv: Float[np.ndarray, "k 2"]) -> Float[np.ndarray, "k 2"]:
+        """Scan pixels ``(u, v)`` → leaf-frame points ``(x, y)``, cm."""
+        uv = _check_points(uv, "uv")
+        view = (uv - self.base_px) * np.array([1.0, -1.0]) / self.px_per_cm
+        return view @ self._rot.T
+
+    def leaf_to_pixel(self, xy_cm: Float[np.ndarray, "k 2"]) -> Float[np.ndarray, "k 2"]:
+        """Leaf-frame points ``(x, y)`` in cm → scan pixels ``(u, v)``."""
+        xy = _check_points(xy_cm, "xy_cm")
+        view = xy @ self._rot
+        return view * self.px_per_cm * np.array([1.0, -1.0]) + self.base_px
+
+    @property
+    def length_cm(self) -> float:
+        """Base-to-tip distance, cm."""
+        return self.outline.length
+
+
+def _check_points(p, name: str) -> np.ndarray:
+    a = np.asarray(p)
+    if a.ndim == 1 and a.shape == (2,):
+        a = a[None]
+    if a.ndim != 2:
+        raise WiltfitError(f"{name} must be an array of points (k, 2); got ndim {a.ndim}")
+    if a.shape[1] != 2:
+        raise WiltfitError(f"{name} must have shape (k, 2); got {a.shape}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise WiltfitError(f"{name} must hold numbers; got dtype {a.dtype}")
+    return a.astype(np.float64)
+
+
+def _check_pixel(p, name: str, h: int, w: int) -> np.ndarray | None:
+    if p is None:
+        return None
+    a = np.asarray(p)
+    if a.ndim != 1:
+        raise WiltfitError(f"{name} must be a pixel (u, v); got ndim {a.ndim}")
+    if a.shape != (2,):
+        raise WiltfitError(f"{name} must be a pixel (u, v); got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
+        raise WiltfitError(f"{name} must be a finite pixel (u, v); got {p!r}")
+    a = a.astype(np.float64)
+    if not (-0.5 <= a[0] <= w - 0.5 and -0.5 <= a[1] <= h - 0.5):
+        raise WiltfitError(f"{name} ({a[0]:g}, {a[1]:g}) lies outside the {w}x{h} scan")
+    return a
+
+
+# ------------------------------------------------------------------------------------------
+# base and tip
+
+
+def _disk(r: int) -> np.ndarray:
+    y, x = np.mgrid[-r : r + 1, -r : r + 1]
+    return x * x + y * y <= r * r
+
+
+def _symmetry_axis(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid and unit direction (u, v) of the mask's best mirror axis."""
+    v, u = np.nonzero(mask)
+    pts = np.column_stack([u, v]).astype(np.float64)
+    c = pts.mean(axis=0)
+    # Work on a coarse grid: the axis needs degrees, not pixels.
+    h, w = mask.shape
+    step = max(1, int(np.ceil(max(h, w) / 160)))
+    small = mask[::step, ::step]
+    sv, su = np.nonzero(small)
+    sp = np.column_stack([su, sv]).astype(np.float64) * step
+    cov = np.cov((pts - c).T)
+    evals, evecs = np.linalg.eigh(cov)
+    major = evecs[:, -1]
+    base_angle = np.arctan2(major[1], major[0])
+    best, best_dir = -1.0, major
+    for da in np.radians(np.arange(-90.0, 90.0, 2.0)):
+        a = base_angle + da
+        d = np.array([np.cos(a), np.sin(a)])
+        q = sp - c
+        refl = 2.0 * np.outer(q @ d, d) - q + c
+        iu = np.round(refl[:, 0] / step).astype(int)
+        iv = np.round(refl[:, 1] / step).astype(int)
+        ok = (iu >= 0) & (iv >= 0) & (iu < small.shape[1]) & (iv < small.shape[0])
+        hit = np.count_nonzero(small[iv[ok], iu[ok]])
+        iou = hit / (2 * len(sp) - hit)
+        # Prefer the long axis among near-equal mirrors (a round leaf is symmetric both ways).
+        score = iou + 0.02 * abs(np.cos(da))
+        if score > best:
+            best, best_dir = score, d
+    return c, best_dir
+
+
+def _axis_ends(contour: np.ndarray, c: np.ndarray, d: np.ndarray, band: float):
+    """Contour points nearest the axis line at each end: (index_plus, index_minus)."""
+    q = contour - c
+    along = q @ d
+    across = np.abs(q @ np.array([-d[1], d[0]]))
+    near = across <= band
+    if near.sum() < 2:
+        near = across <= 3 * band
+    idx = np.flatnonzero(near)
+    ip = idx[np.argmax(along[idx])]
+    im = idx[np.argmin(along[idx])]
+    return ip, im
+
+
+def _hull_depth(points: np.ndarray, hull_pts: np.ndarray) -> np.ndarray:
+    """Distance of points inside a convex polygon to its boundary."""
+    import shapely
+
+    ring = shapely.LinearRing(hull_pts)
+    return shapely.distance(shapely.points(points), ring)
+
+
+def find_base_tip(
+    mask: Bool[np.ndarray, "H W"],
+    image: UInt8[np.ndarray, "H W 3"] | None = None,
+) -> tuple[Float[np.ndarray, "2"], Float[np.ndarray, "2"], dict]:
+    """Find a leaf's base (petiole junction) and tip in a mask, ``(u, v)`` px.
+
+    Rules, in order (see also the module docstring):
+
+    1. **sinus** — if one end of the mirror-symmetry axis sits in a notch (more than 3 % of the
+       leaf's length inside the convex hull), that is the base (cordate and lobed leaves).
+    2. **petiole colour** (needs ``image``) — otherwise the ends of the principal axis are
+       compared: the end whose last 3 % is clearly less green than the blade (by over 15 % of
+       the blade's greenness) carries the brown or woody petiole and is the base.
+    3. **blunt** — otherwise the end whose last 15 % holds more of the leaf's area is the base
+       (tips are acute or acuminate more often than bases).
+
+    A petiole at the base (the thin stalk an opening at a tenth of the blade's width removes) is
+    cut off, and the base is where it met the blade. The tip is the blade's boundary point
+    farthest from the base.
+
+    Returns
+    -------
+    base, tip : (2,) float
+        ``(u, v)`` px, on the blade's boundary.
+    info : dict
+        ``"rule"`` (which rule decided), ``"petiole"`` and ``"blade"`` masks, and the scores.
+    """
+    import shapely
+    from scipy import ndimage
+
+    from .segmentation import green_index
+    from .silhouette import Silhouette
+
+    sil = Silhouette(mask)
+    contour = sil.contours[0]
+    v, u = np.nonzero(mask)
+    pts = np.column_stack([u, v]).astype(np.float64)
+    info: dict = {}
+
+    # (1) sinus, on the mirror axis
+    c_sym, d_sym = _symmetry_axis(mask)
+    length_sym = float(np.ptp(contour @ d_sym))
+    ip, im = _axis_ends(contour, c_sym, d_sym, band=max(2.0, 0.04 * length_sym))
+    hull = np.asarray(shapely.convex_hull(shapely.MultiPoint(contour)).exterior.coords)
+    depth = _hull_depth(np.array([contour[ip], contour[im]]), hull) / length_sym
+    info["depth"] = depth
+    base_end = None
+    if max(depth) > _SINUS_DEPTH and min(depth) < 0.5 * max(depth):
+        base_end = contour[ip] if depth[0] > depth[1] else contour[im]
+        info["rule"] = "sinus"
+    else:
+        c = pts.mean(axis=0)
+        evals, evecs = np.linalg.eigh(np.cov((pts - c).T))
+        d = evecs[:, -1]
+        s = (pts - c) @ d
+        lo, hi = float(s.min()), float(s.max())
+        length = hi - lo
+        ends = [pts[int(np.argmax(s))], pts[int(np.argmin(s))]]  # (+d end, -d end)
+        sel = [s > hi - 0.03 * length, s < lo + 0.03 * length]
+        decided = None
+        if image is not None:
+            g = green_index(image)
+            blade_g = float(np.median(g[mask]))
+            g_end = [float(np.median(g[v[k], u[k]])) for k in sel]
+            info["green_ends"] = g_end
+            if blade_g > 0 and abs(g_end[0] - g_end[1]) > 0.15 * blade_g:
+                decided = int(np.argmin(g_end))
+                info["rule"] = "petiole colour"
+        if decided is None:
+            area = [np.count_nonzero(s > hi - 0.15 * length), np.count_nonzero(s < lo + 0.15 * length)]
+            info["end_area"] = area
+            decided = int(np.argmax(area))
+            info["rule"] = "blunt"
+        base_end = ends[decided]
+
+    # Cut the petiole off: the thin part of the leaf at the base end.
+    edt = ndimage.distance_transform_edt(mask)
+    r = max(2, int(round(0.1 * float(edt.max()))))
+    pad = r + 1
+    opened = ndimage.binary_opening(np.pad(mask, pad), structure=_disk(r))[pad:-pad, pad:-pad]
+    thin = mask & ~opened
+    lab, n = ndimage.label(thin)
+    length_all = float(np.ptp(pts @ (d_sym if info["rule"] == "sinus" else d)))
+    petiole = np.zeros_like(mask)
+    blade = mask
+    base = base_end
+    if n and info["rule"] != "sinus":
+        dist = np.hypot(u - base_end[0], v - base_end[1])
+        near = (dist < 0.05 * length_all) & thin[v, u]
+        if near.any():
+            k = int(np.bincount(lab[v[near], u[near]]).argmax())
+            cand = lab == k
+            # Only a stalk: at least as long as it is wide beyond the blade.
+            reach = float(ndimage.distance_transform_edt(~opened)[cand].max())
+            width = 2.0 * float(edt[cand].max())
+            if reach >= width and cand.sum() < 0.1 * mask.sum():
+                petiole = cand
+                blade_lab, nb = ndimage.label(mask & ~petiole)
+                sizes = np.bincount(blade_lab.ravel())
+                sizes[0] = 0
+                blade = blade_lab == int(np.argmax(sizes))
+                contact = ndimage.binary_dilation(petiole, structure=_disk(1)) & blade
+                if contact.any():
+                    cv, cu = np.nonzero(contact)
+                    base = np.array([cu.mean(), cv.mean()])
+    bcont = Silhouette(blade).contours[0]
+    base = bcont[int(np.argmin(np.linalg.norm(bcont - base, axis=1)))]
+    tip = _visible_tip(bcont, base)
+    info["petiole"] = petiole
+    info["blade"] = blade
+    return base, tip, info
+
+
+def _visible_tip(contour: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """The boundary point farthest from the base that the base sees along a straight line.
+
+    The midvein runs straight from base to tip in the leaf frame, so it must stay on the blade;
+    for a tip that curls sideways (a drip tip dried in a hook) this is where the curl begins.
+    """
+    import shapely
+
+    # 1.5 px inside the margin, so the line stays on the blade after resampling to feature points
+    poly = shapely.Polygon(contour).buffer(-1.5)
+    if poly.is_empty:
+        poly = shapely.Polygon(contour)
+    dist = np.linalg.norm(contour - base, axis=1)
+    order = np.argsort(dist)[::-1]
+    for start in range(0, len(order), 256):
+        idx = order[start : start + 256]
+        # Both ends lie on the margin: test the segment less 3 px at each end.
+        p = contour[idx]
+        u = (p - base) / np.maximum(np.linalg.norm(p - base, axis=1, keepdims=True), 1e-9)
+        lines = shapely.linestrings(np.stack([base + 3.0 * u, p - 3.0 * u], 1))
+        ok = shapely.covers(poly, lines)
+        if ok.any():
+            return contour[idx[int(np.argmax(ok))]]
+    return contour[order[0]]
+
+
+# ------------------------------------------------------------------------------------------
+# outline
+
+
+def _resample_open(curve: np.ndarray, n: int) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.linspace(0.0, s[-1], n)
+    out = np.column_stack([np.interp(t, s, curve[:, 0]), np.interp(t, s, curve[:, 1])])
+    out[0], out[-1] = curve[0], curve[-1]
+    return out
+
+
+def _feature_points(curve: np.ndarray, n: int, keep_tol: float) -> np.ndarray:
+    """Resample a curve to ``n`` points evenly in arc length, plus its sharp corners.
+
+    Corners (lobe tips, sinus bottoms) that even spacing would cut are kept: the
+    Douglas-Peucker vertices of the curve at tolerance ``keep_tol`` are merged in.
+    """
+    import shapely
+
+    even = _resample_open(curve, n)
+    corners = np.asarray(shapely.LineString(curve).simplify(keep_tol).coords)
+    seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t_even = np.linspace(0.0, s[-1], n)
+
+    def arc(p):
+        return s[int(np.argmin(np.linalg.norm(curve - p, axis=1)))]
+
+    t_corner = np.array([arc(p) for p in corners[1:-1]])
+    spacing = s[-1] / max(n - 1, 1)
+    pts = [(t, p) for t, p in zip(t_even, even)]
+    for t, p in zip(t_corner, corners[1:-1]):
+        if np.min(np.abs(t_even - t)) > 1e-3 * spacing:
+            pts.append((t, p))
+    pts.sort(key=lambda x: x[0])
+    out = np.array([p for _, p in pts])
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(out, axis=0), axis=1) > 1e-9])
+    return out[keep]
+
+
+def _midvein(left: np.ndarray, right: np.ndarray, length: float, m: int, poly) -> np.ndarray:
+    """Midvein from base (0, 0) to tip (L, 0): midway across the blade at each station."""
+    import shapely
+
+    xs = np.linspace(0.0, length, m)
+    pts = [np.array([0.0, 0.0])]
+    prev = 0.0
+    for x in xs[1:-1]:
+        line = shapely.LineString([(x, -10 * length), (x, 10 * length)])
+        inter = poly.intersection(line)
+        segs = [g for g in getattr(inter, "geoms", [inter]) if g.length > 0]
+        if not segs:
+            pts.append(np.array([x, prev]))
+            continue
+        best = min(segs, key=lambda g: abs(0.5 * (g.bounds[1] + g.bounds[3]) - prev))
+        y = 0.5 * (best.bounds[1] + best.bounds[3])
+        pts.append(np.array([x, y]))
+        prev = y
+    pts.append(np.array([length, 0.0]))
+    mid = np.array(pts)
+    # Smooth lightly (the blade's width wobbles with teeth and damage), ends fixed.
+    if m > 4:
+        k = np.array([0.25, 0.5, 0.25])
+        for _ in range(3):
+            mid[1:-1, 1] = np.convolve(mid[:, 1], k, mode="valid")
+    line = shapely.LineString(mid)
+    if not poly.buffer(1e-6 * length).covers(line):
+        straight = np.column_stack([xs, np.zeros(m)])
+        if poly.buffer(1e-6 * length).covers(shapely.LineString(straight)):
+            return straight
+    return mid
+
+
+def template_from_scan(
+    image,
+    *,
+    px_per_cm: float,
+    base=None,
+    tip=None,
+    venation: str | None = None,
+    n_points: int = 48,
+    midvein_points: int = 21,
+    mask: Bool[np.ndarray, "H W"] | None = None,
+    name: str = "scan",
+    **segment_kwargs,
+) -> ScanTemplate:
+    """Make a leaf template from a flat top-view scan of one leaf.
+
+    Parameters
+    ----------
+    image : path or (H, W, 3) uint8
+        The scan (RGB), one leaf flat on a plain background, seen from above (looking along −Z).
+        A scan with several leaves gives the largest; pass ``roi=`` or ``seed=`` (see
+        :func:`wiltfit.segmentation.segment_leaf`) to choose another.
+    px_per_cm : float
+        Scan scale, pixels per cm (a 600 dpi scan is 236.2 px/cm).
+    base, tip : (u, v) px, optional
+        Leaf base (petiole junction) and tip in the scan; found automatically when absent
+        (:func:`find_base_tip`). A given base is snapped to the blade's boundary.
+    venation : {"pinnate", "actinodromous"}, optional
+        Override the venation type; by default actinodromous for lobed or cordate blades
+        (solidity below 0.88, or the base in a sinus), otherwise pinnate.
+    n_points : int
+        Feature points per boundary curve, evenly spaced in arc length (sharp lobe tips and
+        sinus bottoms are kept as extra points).
+    midvein_points : int
+        Feature points on the midvein.
+    mask : (H, W) bool, optional
+        Use this leaf mask instead of segmenting the image.
+    name : str
+        Label for the outline.
+    **segment_kwargs
+        Passed to :func:`wiltfit.segmentation.segment_leaf`.
+
+    Returns
+    -------
+    ScanTemplate
+
+    Raises
+    ------
+    WiltfitError
+        Bad image, scale, pixels or options; no leaf in the scan; or an outline that cannot be
+        made (e.g. base and tip given at the same point).
+    """
+    import shapely
+    from scipy import ndimage
+
+    from .segmentation import segment_leaf
+    from .silhouette import Silhouette, _check_mask
+
+    img = load_image(image)
+    h, w = img.shape[:2]
+    try:
+        s = float(px_per_cm)
+    except (TypeError, ValueError):
+        raise WiltfitError(f"px_per_cm must be a positive number; got {px_per_cm!r}") from None
+    if not np.isfinite(s) or s <= 0:
+        raise WiltfitError(f"px_per_cm must be a positive number; got {px_per_cm!r}")
+    if venation is not None and venation not in VENATIONS:
+        raise WiltfitError(f"venation must be one of {VENATIONS}; got {venation!r}")
+    for nm, val, lo in (("n_points", n_points, 4), ("midvein_points", midvein_points, 2)):
+        if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
+            raise WiltfitError(f"{nm} must be an integer >= {lo}; got {val!r}")
+    base = _check_pixel(base, "base", h, w)
+    tip = _check_pixel(tip, "tip", h, w)
+    if mask is None:
+        leaf = segment_leaf(img, **segment_kwargs)
+    else:
+        leaf = _check_mask(mask)
+        if leaf.shape != (h, w):
+            raise WiltfitError(f"mask must have the scan's shape {(h, w)}; got {leaf.shape}")
+        lab, n = ndimage.label(leaf)
+        if n == 0:
+            raise WiltfitError("mask is empty: no leaf to make a template from")
+        sizes = np.bincount(lab.ravel())
+        sizes[0] = 0
+        leaf = ndimage.binary_fill_holes(lab == int(np.argmax(sizes)))
+    if leaf.sum() < 50:
+        raise WiltfitError(f"the leaf in the scan has only {int(leaf.sum())} px; too small")
+
+    auto_base, auto_tip, info = find_base_tip(leaf, img)
+    blade = info["blade"] if base is None else leaf
+    petiole = info["petiole"] if base is None else np.zeros_like(leaf)
+    cont = Silhouette(blade).contours[0]
+    if base is None:
+        base = auto_base
+    if tip is None:
+        tip = auto_tip if info["blade"] is blade else cont[
+            int(np.argmax(np.linalg.norm(cont - base, axis=1)))
+        ]
+    ib = int(np.argmin(np.linalg.norm(cont - base, axis=1)))
+    it = int(np.argmin(np.linalg.norm(cont - tip, axis=1)))
+    base_px, tip_px = cont[ib].copy(), cont[it].copy()
+    if ib == it or np.linalg.norm(tip_px - base_px) < 2.0:
+        raise WiltfitError("base and tip fall on the same point of the leaf boundary")
+
+    # Split the ring at base and tip. Contours run counter-clockwise on screen, which is
+    # counter-clockwise in the view frame (u, -v) too: going from the base CCW we pass the
+    # right (-Y) side to reach the tip.
+    k = len(cont)
+    if it > ib:
+        right_px = cont[ib : it + 1]
+        left_px = np.vstack([cont[it:], cont[: ib + 1]])[::-1]
+    else:
+        right_px = np.vstack([cont[ib:], cont[: it + 1]])
+        left_px = cont[it : ib + 1][::-1]
+    del k
+
+    tpl = ScanTemplate(
+        outline=Outline(np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[0.0, 0.0], [1.0, 0.0]]),
+                        np.array([[0.0, 0.0], [1.0, 0.0]])),
+        image=img, mask=blade, leaf_mask=leaf, venation="pinnate",
+        base_px=base_px, tip_px=tip_px, px_per_cm=s,
+    )
+    left = tpl.pixel_to_leaf(left_px)
+    right = tpl.pixel_to_leaf(right_px)
+    length = float(np.linalg.norm(tpl.pixel_to_leaf(tip_px)[0]))
+    keep_tol = 0.75 / s  # 0.75 px
+    left = _feature_points(left, n_points, keep_tol)
+    right = _feature_points(right, n_points, keep_tol)
+    left[0] = right[0] = (0.0, 0.0)
+    left[-1] = right[-1] = (length, 0.0)
+    ring = np.concatenate([right, left[::-1][1:-1]])
+    poly = shapely.Polygon(ring)
+    if not poly.is_valid:
+        poly = shapely.make_valid(poly)
+        if poly.geom_type != "Polygon":
+            poly = max(getattr(poly, "geoms", [poly]), key=lambda g: g.area)
+    mid = _midvein(left, right, length, midvein_points, poly)
+    outline = Outline(left, right, mid, name=name)
+    try:
+        outline.validate()
+    except WiltfitError as e:
+        raise WiltfitError(f"could not make an outline from the scan: {e}") from None
+
+    if venation is None:
+        solidity = float(blade.sum()) / max(
+            float(shapely.convex_hull(shapely.MultiPoint(cont)).area), 1.0
+        )
+        lobed = solidity < _LOBED_SOLIDITY or info.get("rule") == "sinus"
+        venation = "actinodromous" if lobed else "pinnate"
+
+    vkw: dict = {}
+    if venation == "actinodromous":
+        ends = _lateral_ends(outline, per_side=2)
+        if ends is not None:
+            vkw = {"primaries": len(ends) + 1, "ends": ends}
+
+    centre = np.zeros((0, 2))
+    if petiole.any():
+        v, u = np.nonzero(petiole)
+        pts = np.column_stack([u, v]).astype(np.float64)
+        order = np.argsort(np.linalg.norm(pts - base_px, axis=1))
+        centre = pts[order[:: max(1, len(order) // 20)]]
+    return ScanTemplate(
+        outline=outline, image=img, mask=blade, leaf_mask=leaf, venation=venation,
+        base_px=base_px, tip_px=tip_px, px_per_cm=s, petiole_px=centre, venation_kw=vkw,
+    )
+
+
+def _lateral_ends(outline: Outline, per_side: int) -> np.ndarray | None:
+    """End points for lateral primaries of an actinodromous leaf, cm (leaf frame).
+
+    On each side, the sector between 15 degrees from the midvein and the widest angle at which
+    the base still sees the blade is split into ``per_side`` equal sectors; each primary ends
+    at the farthest boundary point of its sector visible from the base (on lobed leaves, the
+    lobe tips). Ordered L1, R1, L2, R2, … from the midvein outward.
+    """
+    import shapely
+
+    poly = outline.shapely()
+    inner = poly.buffer(-1e-3 * outline.length)
+    ring = np.concatenate([outline.right, outline.left[::-1][1:-1]])
+    ring = ring[np.linalg.norm(ring, axis=1) > 1e-9 * outline.length]
+    lines = shapely.linestrings(np.stack([np.zeros_like(ring) + 1e-6 * ring, ring], 1))
+    visible = shapely.covers(poly.buffer(1e-6 * outline.length), lines)
+    # Segments hugging the margin count only if their inner part is on the blade too.
+    mids = shapely.points(0.98 * ring)
+    visible &= shapely.covers(inner, mids) | ~np.isfinite(ring[:, 0])
+    ang = np.degrees(np.arctan2(ring[:, 1], ring[:, 0]))
+    dist = np.linalg.norm(ring, axis=1)
+    out = {}
+    for side, sgn in (("L", 1.0), ("R", -1.0)):
+        a = sgn * ang
+        ok = visible & (a > 15.0) & (a < 170.0)
+        if not ok.any():
+            return None
+        hi = float(a[ok].max())
+        edges = np.linspace(15.0, hi + 1e-9, per_side + 1)
+        for i in range(per_side):
+            sel = ok & (a >= edges[i]) & (a <= edges[i + 1])
+            if not sel.any():
+                return None
+            j = np.flatnonzero(sel)[int(np.argmax(dist[sel]))]
+            out[(i, side)] = ring[j]
+    return np.array([out[(i, sd)] for i in range(per_side) for sd in ("L", "R")])

@@ -74,7 +74,7 @@ def geodesic_distances(mesh: LeafMesh) -> Float[np.ndarray, "n V"]:
     return d[inv]
 
 
-def bind(mesh: LeafMesh, mode: str = "nearest", *, k: int = 4) -> Binding:
+def bind(mesh: LeafMesh, mode: str = "nearest", *, k: int = 6) -> Binding:
     """Bind every mesh vertex to skeleton joints.
 
     Parameters

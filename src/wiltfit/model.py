@@ -116,7 +116,7 @@ class LeafModel:
         min_edge_cm: float = 0.5,
         binding: str = "nearest",
         spacing_cm: float | None = None,
-        smooth_k: int = 4,
+        smooth_k: int = 6,
         venation_kw: dict | None = None,
     ) -> "LeafModel":
         """Build a model from an outline.
@@ -181,7 +181,7 @@ class LeafModel:
         binding: str = "nearest",
         spacing_cm: float | None = None,
         venation: str | Skeleton | None = None,
-        smooth_k: int = 4,
+        smooth_k: int = 6,
     ) -> "LeafModel":
         """A preset leaf: ``"cucumber"`` (cordate, shallow lobes) or ``"watermelon"`` (deeply
         lobed), ``length_cm`` from base to tip.

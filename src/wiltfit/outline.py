@@ -14,7 +14,7 @@ from jaxtyping import Float
 
 from ._errors import WiltfitError
 
-__all__ = ["Outline", "parametric", "preset", "PRESETS"]
+__all__ = ["Outline", "parametric", "preset", "PRESETS", "lobe_tips"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,8 +153,11 @@ class Outline:
                 return (a - base) @ rot.T
 
             L, R, M = tf(L), tf(R), tf(M)
-            # the left curve belongs on +Y: compare the signed areas between curve and midline
-            if np.trapezoid(L[:, 1], L[:, 0]) < np.trapezoid(R[:, 1], R[:, 0]):
+            # the left curve belongs on +Y: the ring base -> right -> tip -> left must run
+            # counter-clockwise
+            ring = np.concatenate([R, L[::-1][1:-1]])
+            x, y = ring.T
+            if np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) < 0:
                 L, R = R, L
         L[0] = R[0] = M[0] = L[0]
         L[-1] = R[-1] = M[-1] = L[-1]

@@ -8,9 +8,18 @@ images are ``(H, W, 3)`` uint8 RGB arrays, pixel ``(u, v) = (column, row)``.
 from importlib.metadata import PackageNotFoundError, version as _version
 
 from ._errors import WiltfitError as WiltfitError
+from .images import load_image as load_image
 from .kinematics import pose as pose
+from .markers import (
+    MarkerScale as MarkerScale,
+    detect_aruco_scale as detect_aruco_scale,
+    estimate_camera as estimate_camera,
+)
 from .model import LeafModel as LeafModel
 from .outline import Outline as Outline
+from .scan import ScanTemplate as ScanTemplate, template_from_scan as template_from_scan
+from .segmentation import segment_components as segment_components, segment_leaf as segment_leaf
+from .silhouette import Silhouette as Silhouette
 from .traits import LeafTraits as LeafTraits, leaf_traits as leaf_traits
 from .venation import Skeleton as Skeleton, VeinSpec as VeinSpec
 

@@ -23,7 +23,7 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from ._errors import WiltfitError
-from .camera import gravity_in_leaf, leaf_rotation
+from .camera import leaf_rotation
 from .constraints import constrained_pose
 from .deform import skin
 from .kinematics import check_tree
@@ -53,8 +53,9 @@ class LeafInstance:
         Binding of each vertex to skeleton joints.
     position : (3,) float
         Attachment point of the leaf base on the plant, cm, world (+Z up).
-    azimuth_deg, inclination_deg : float
-        Turn of the midvein about +Z from +X, and its rise above the horizontal (tip up > 0).
+    azimuth_deg, inclination_deg, roll_deg : float
+        Turn of the midvein about +Z from +X, its rise above the horizontal (tip up > 0) and the
+        blade's roll about the midvein (left, +Y, edge up > 0), degrees.
     name : str
         A label.
     """
@@ -70,6 +71,7 @@ class LeafInstance:
     position: Float[np.ndarray, "3"] = field(default_factory=lambda: np.zeros(3))
     azimuth_deg: float = 0.0
     inclination_deg: float = 0.0
+    roll_deg: float = 0.0
     name: str = "leaf"
 
     def __post_init__(self):
@@ -105,16 +107,19 @@ class LeafInstance:
         pos = np.asarray(self.position, dtype=float)
         if pos.shape != (3,):
             raise WiltfitError(f"position must have shape (3,); got {pos.shape}")
-        for nm, val in (("azimuth_deg", self.azimuth_deg), ("inclination_deg", self.inclination_deg)):
+        for nm in ("azimuth_deg", "inclination_deg", "roll_deg"):
+            val = getattr(self, nm)
             if not np.isfinite(val):
                 raise WiltfitError(f"{nm} must be finite; got {val}")
+            object.__setattr__(self, nm, float(val))
         arrays = dict(rest=rest, parent=parent, vein=vein, vertices=V, faces=F.astype(np.int64),
                       uv=uv, joints=J.astype(np.int64), weights=W, position=pos)
+        with jax.ensure_compile_time_eval():  # concrete even when first used under jit
+            rot = np.array(leaf_rotation(self.azimuth_deg, self.inclination_deg, self.roll_deg))
+        arrays["_rotation"] = rot
         for nm, a in arrays.items():
             a.setflags(write=False)
             object.__setattr__(self, nm, a)
-        object.__setattr__(self, "azimuth_deg", float(self.azimuth_deg))
-        object.__setattr__(self, "inclination_deg", float(self.inclination_deg))
 
     @classmethod
     def from_model(
@@ -124,6 +129,7 @@ class LeafInstance:
         position: Sequence[float] = (0.0, 0.0, 0.0),
         azimuth_deg: float = 0.0,
         inclination_deg: float = 0.0,
+        roll_deg: float = 0.0,
         name: str | None = None,
     ) -> "LeafInstance":
         """Place a :class:`wiltfit.LeafModel` on a plant (its mesh, skeleton and binding)."""
@@ -136,7 +142,7 @@ class LeafInstance:
             vein=np.asarray(model.skeleton.vein), vertices=np.asarray(mesh.vertices),
             faces=np.asarray(mesh.faces), uv=np.asarray(uv), joints=np.asarray(model.binding.joints),
             weights=np.asarray(model.binding.weights), position=np.asarray(position, dtype=float),
-            azimuth_deg=azimuth_deg, inclination_deg=inclination_deg,
+            azimuth_deg=azimuth_deg, inclination_deg=inclination_deg, roll_deg=roll_deg,
             name=name or getattr(getattr(model, "outline", None), "name", "leaf"),
         )
 
@@ -155,12 +161,12 @@ class LeafInstance:
     @property
     def rotation(self) -> Float[np.ndarray, "3 3"]:
         """Leaf frame → world rotation, ``x_world = position + R @ x_leaf``."""
-        return np.asarray(leaf_rotation(self.azimuth_deg, self.inclination_deg))
+        return self._rotation
 
     @property
     def down(self) -> Float[np.ndarray, "3"]:
         """World gravity ``(0, 0, -1)`` in this leaf's frame."""
-        return np.asarray(gravity_in_leaf(self.rotation))
+        return -self._rotation[2, :]  # R^T (0, 0, -1), as camera.gravity_in_leaf
 
     @property
     def vertex_joint(self) -> Int[np.ndarray, " V"]:

@@ -120,6 +120,75 @@ def test_out_folder_with_other_files_is_refused(case_dir, tmp_path, capsys):
     assert [p.name for p in out.iterdir()] == ["notes.txt"]
 
 
+def _stub_fit(converged=True, mesh_ok=True):
+    """A stand-in for wiltfit.fit.fit_photo that returns at once: these tests are about the
+    command line's plumbing (files, atomicity, exit status), not about the fit."""
+    from types import SimpleNamespace
+
+    from wiltfit.traits import leaf_traits
+
+    calls = []
+
+    def fit_photo(photo, *, template, px_per_cm, base=None, view="side", **kw):
+        calls.append(dict(px_per_cm=px_per_cm, base=base, view=view, **kw))
+        t = np.zeros(template.n_joints)
+        traits = leaf_traits(np.asarray(template.mesh.vertices), template)
+        mask = np.zeros(photo.shape[:2], bool)
+        mask[40:60, 30:120] = True
+        summary = {
+            "traits": traits.as_dict(), "iou": 0.95, "t": t.tolist(),
+            "t_se": [float("nan")] * len(t), "converged": converged,
+        }
+        return SimpleNamespace(
+            converged=converged, message="" if converged else "IoU 0.31 < 0.85", result="stub",
+            t=t, traits=traits, iou=0.95, masks=[mask], mesh=template.mesh if mesh_ok else None,
+            as_dict=lambda: dict(summary),
+        )
+
+    fit_photo.calls = calls
+    return fit_photo
+
+
+def test_outputs_per_contract_with_the_fit_stubbed(case_dir, tmp_path, monkeypatch):
+    import wiltfit.fit
+
+    stub = _stub_fit()
+    monkeypatch.setattr(wiltfit.fit, "fit_photo", stub, raising=False)
+    out = tmp_path / "out"
+    assert _run(_fit_argv(case_dir, out, **{"--base": "30,50"})) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert sorted(p.name for p in out.iterdir()) == ["fit.json", "leaf.glb", "overlay.png"]
+    res = json.loads((out / "fit.json").read_text())  # strict JSON: NaN became null
+    assert FIT_KEYS <= set(res) and TRAIT_KEYS <= set(res["traits"])
+    assert res["t_se"][0] is None
+    tr = _truth(case_dir)
+    assert stub.calls == [dict(px_per_cm=tr["px_per_cm"], base=(30.0, 50.0), view="side", solver="levenberg-marquardt")]
+
+
+def test_a_fit_that_does_not_converge_exits_2_and_keeps_old_results(case_dir, tmp_path, monkeypatch, capsys):
+    import wiltfit.fit
+
+    monkeypatch.setattr(wiltfit.fit, "fit_photo", _stub_fit(), raising=False)
+    out = tmp_path / "out"
+    assert _run(_fit_argv(case_dir, out)) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    monkeypatch.setattr(wiltfit.fit, "fit_photo", _stub_fit(converged=False), raising=False)
+    _assert_one_line_error(capsys, _run(_fit_argv(case_dir, out)), "converge", "IoU 0.31")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_a_failure_while_writing_leaves_nothing_behind(case_dir, tmp_path, monkeypatch, capsys):
+    import wiltfit.fit
+
+    monkeypatch.setattr(wiltfit.fit, "fit_photo", _stub_fit(mesh_ok=False), raising=False)
+    out = tmp_path / "out"
+    rc = _run(_fit_argv(case_dir, out))
+    assert rc == 2
+    assert not list(tmp_path.iterdir())
+
+
 @pytest.fixture(scope="module")
 def fitted(case_dir, tmp_path_factory):
     """One `wiltfit fit` run on the synthetic case with its scan as the template."""

@@ -112,7 +112,10 @@ def load_image(
         try:
             im = Image.open(path)
         except Image.DecompressionBombError as e:
-            raise WiltfitError(f"image file {str(path)!r} is too large to decode safely: {e}") from None
+            raise WiltfitError(
+                f"image file {str(path)!r} claims more pixels than can be decoded safely ({e}); "
+                "refusing to decode it"
+            ) from None
         except (OSError, SyntaxError, ValueError) as e:
             raise WiltfitError(f"image file {str(path)!r} is not a readable image ({e})") from None
         with im:

@@ -188,10 +188,13 @@ def _background(rng, shape, *, light: bool) -> np.ndarray:
         base = rng.uniform(230, 250) + rng.normal(0, 2, 3)
         low_amp, pix = 4.0, 0.6
     else:
-        base = np.array([rng.uniform(150, 200), rng.uniform(140, 185), rng.uniform(120, 170)])
+        # A grey-beige or bluish backdrop, never greener than it is red or blue: a backdrop
+        # cabinet or wall, not foliage.
+        g = rng.uniform(150, 205)
+        base = g + np.array([rng.uniform(0, 12), rng.uniform(-10, -2), rng.uniform(-15, 12)])
         low_amp, pix = 18.0, 5.0
     # Mostly grey low-frequency variation with a little tint: a backdrop, not foliage.
-    low = rng.normal(0, 1, (4, 4, 1)) + 0.25 * rng.normal(0, 1, (4, 4, 3))
+    low = rng.normal(0, 1, (4, 4, 1)) + 0.15 * rng.normal(0, 1, (4, 4, 3)) * np.array([1.0, 0.0, 1.0])
     low = cv2.resize(low.astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
     img = base[None, None, :] + low_amp * low + rng.normal(0, pix, (H, W, 3))
     return img
@@ -309,7 +312,7 @@ def render_view(
     s = float(camera.px_per_cm)
     base = np.asarray(camera.anchor, dtype=float)
     if stem:
-        stem_rgb = np.array([112.0, 100.0, 58.0]) * rng.uniform(0.9, 1.1, 3)
+        stem_rgb = np.array([125.0, 96.0, 68.0]) * rng.uniform(0.92, 1.08, 3)  # a woody brown
         width = max(int(round(0.25 * s)), 2)
         if camera.view == "side":
             node = base + np.array([-1.2 * s, 1.0 * s])

@@ -18,6 +18,7 @@ outside traced code. Conventions: cm, degrees, +Z up; images RGB uint8, pixels `
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -372,6 +373,14 @@ def _noisy_mask(mask: np.ndarray, noise: float, rng: np.random.Generator) -> np.
 # public entry point
 
 
+@functools.lru_cache(maxsize=8)
+def _preset_model(preset: str, length_cm: float):
+    # Building a model triangulates and binds; many cases share one.
+    from .model import LeafModel
+
+    return LeafModel.from_preset(preset, length_cm=length_cm)
+
+
 def make_case(
     seed: int,
     *,
@@ -444,9 +453,7 @@ def make_case(
         raise WiltfitError(f"length_cm must be a positive number; got {length_cm!r}")
     label = preset
     if model is None:
-        from .model import LeafModel
-
-        model = LeafModel.from_preset(preset, length_cm=float(length_cm))
+        model = _preset_model(preset, float(length_cm))
     else:
         outline = getattr(model, "outline", None)
         label = getattr(outline, "name", None) or getattr(model, "name", "leaf")

@@ -98,8 +98,10 @@ def random_truth(model, rng: np.random.Generator) -> dict:
 
     t grows from the base toward the tips (``t_i = a + b s_i^p`` with ``s_i`` the joint's rest
     distance from the base over the leaf length, plus a little per-joint jitter), scaled by the
-    number of bones on the midvein so that the tip droops by roughly 20–80° overall. The leaf is
-    inclined 0–30° up at its base and turned -25..25° in azimuth, with no roll.
+    number of bones on the midvein so that leaves of any joint count wilt alike: for the
+    cucumber preset the base→tip chord ends about -5..40° below the horizontal and the
+    projected area at 80–100 % of the flat leaf. The leaf is inclined 0–30° up at its base and
+    turned -25..25° in azimuth, with no roll.
 
     Returns
     -------

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from wiltfit import WiltfitError
-from wiltfit.synth import make_case, save_case
+from wiltfit.synth import make_case, make_series, save_case
 
 
 @pytest.fixture(scope="module")
@@ -173,3 +173,14 @@ def test_committed_demo_case_is_what_the_generator_makes(model):
     mask = cv2.imread(str(d / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
     iou = (mask & c.mask).sum() / (mask | c.mask).sum()
     assert iou > 0.99
+
+
+def test_series_wilts_one_leaf_step_by_step(model):
+    frames = make_series(2, frames=3, view="side", model=model)
+    assert len(frames) == 3
+    assert len({c.px_per_cm for c in frames}) == 1
+    assert all(c.truth["pose"] == frames[0].truth["pose"] for c in frames)
+    drops = [c.truth["traits"]["tip_drop_cm"] for c in frames]
+    assert drops[0] < drops[1] < drops[2]
+    t_last = np.asarray(frames[-1].truth["t"])
+    assert np.allclose(frames[0].truth["t"], t_last / 3)

@@ -27,7 +27,7 @@ from jaxtyping import Bool, Float, UInt8
 
 from ._errors import WiltfitError
 
-__all__ = ["SynthCase", "make_case", "random_truth", "render_view", "render_scan", "save_case"]
+__all__ = ["SynthCase", "make_case", "make_series", "random_truth", "render_view", "render_scan", "save_case"]
 
 _SS = 4  # supersampling factor of the rasteriser
 _VIEWS = ("side", "top")
@@ -571,6 +571,35 @@ def make_case(
         truth=truth_out,
         model=model,
     )
+
+
+def make_series(seed: int, *, frames: int = 5, view: str = "side", **kw) -> list[SynthCase]:
+    """A time series of one wilting leaf: the state of ``make_case(seed)`` reached step by step.
+
+    Frame ``k`` (0-based) has ``t = t_final * (k + 1) / frames`` with the same placement (pose)
+    and the same photo scale throughout (that of the last, most wilted frame, unless
+    ``px_per_cm`` is given). Other keyword arguments go to :func:`make_case`.
+
+    Returns
+    -------
+    list of SynthCase
+        In time order; each ``truth`` also has ``frame`` and ``frames``.
+    """
+    if int(frames) < 1:
+        raise WiltfitError(f"frames must be at least 1; got {frames!r}")
+    model = kw.pop("model", None)
+    if model is None:
+        model = _preset_model(kw.pop("preset", "cucumber"), float(kw.pop("length_cm", 10.0)))
+    final = random_truth(model, np.random.default_rng(int(seed)))
+    last = make_case(seed, view=view, model=model, truth=final, **kw)
+    kw["px_per_cm"] = last.px_per_cm
+    out = []
+    for k in range(int(frames)):
+        state = dict(final, t=np.asarray(final["t"]) * (k + 1) / int(frames))
+        c = last if k == int(frames) - 1 else make_case(seed, view=view, model=model, truth=state, **kw)
+        c.truth.update(frame=k, frames=int(frames))
+        out.append(c)
+    return out
 
 
 def save_case(case: SynthCase, directory, *, mask: bool = True) -> None:

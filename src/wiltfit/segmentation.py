@@ -37,7 +37,7 @@ METHODS = ("auto", "green", "exg", "lab", "background")
 
 # Floors under the Otsu thresholds: an image with no plant in it must give an (almost) empty mask,
 # not the greener half of the backdrop. Values are in the units of each index.
-_FLOOR = {"green": 12.0, "exg": 0.06, "lab": 6.0, "background": 18.0}
+_FLOOR = {"green": 12.0, "exg": 0.06, "lab": 6.0, "background": 18.0, "chroma": 10.0}
 # A border ring counts as a uniform backdrop if its colours spread less than this (Lab ΔE, the
 # of the distance to their median).
 _UNIFORM_BORDER_DE = 22.0
@@ -159,12 +159,31 @@ def _raw_mask(image, method, background) -> np.ndarray:
     if background is not None or spread < _UNIFORM_BORDER_DE:
         # Uniform backdrop: anything clearly unlike it is foreground too, but only where it
         # touches green tissue (lesions, glossy highlights), not dust or the scanner lid edge.
-        far = dist > _otsu(dist, _FLOOR["background"])
+        # "Unlike" in chroma, not lightness: a cast shadow is the backdrop's colour, darker.
+        cd = _shadow_invariant_distance(image, background)
+        far = cd > _otsu(cd, _FLOOR["chroma"])
         grown = _keep_touching(mask | far, mask)
         # A large gain is not leaf margin or lesions but soil, a pot or a tray around a plant.
         if grown.sum() <= (1.0 + _MAX_BACKGROUND_GAIN) * mask.sum():
             mask = grown
     return mask
+
+
+def _shadow_invariant_distance(image, background=None) -> np.ndarray:
+    """Distance in Lab (a*, b*) from the backdrop's chroma scaled to each pixel's lightness.
+
+    Shading a surface scales its a* and b* roughly with L*, so a shadow on the backdrop stays
+    near ``ab_ref * L / L_ref`` while a leaf, a lesion or a highlight does not.
+    """
+    lab = _lab(image)
+    if background is None:
+        ref = np.median(lab[_border_ring(*lab.shape[:2])], axis=0)
+    else:
+        ref = _lab(np.asarray(background, np.uint8).reshape(1, 1, 3))[0, 0]
+    scale = lab[..., 0] / max(float(ref[0]), 1.0)
+    da = lab[..., 1] - ref[1] * scale
+    db = lab[..., 2] - ref[2] * scale
+    return np.hypot(da, db)
 
 
 def _green_mask(image) -> np.ndarray:

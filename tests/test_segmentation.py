@@ -1,0 +1,204 @@
+"""Segmentation of leaves and plants: synthetic images with known masks, and the real photos."""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from conftest import PHOTOS
+from wiltfit import WiltfitError
+from wiltfit.images import load_image
+from wiltfit.segmentation import segment_components, segment_leaf
+from wiltfit.silhouette import mask_iou
+
+
+def leaf_mask(shape, centre, length, width, angle_deg, lobes=0):
+    """A leaf-like blade: an ovate outline, optionally with lobes, as a pixel mask."""
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    a = np.radians(angle_deg)
+    x = (u - centre[0]) * np.cos(a) + (v - centre[1]) * np.sin(a)
+    y = -(u - centre[0]) * np.sin(a) + (v - centre[1]) * np.cos(a)
+    s = x / length + 0.5  # 0 at the base, 1 at the tip
+    half = 0.5 * width * np.sqrt(np.clip(s * (1 - s), 0, None)) * 2 * (1.15 - 0.3 * s)
+    if lobes:
+        half = half * (1.0 + 0.35 * np.cos(2 * np.pi * lobes * s) ** 2)
+    return (s >= 0) & (s <= 1) & (np.abs(y) <= half)
+
+
+def render(mask, rng, *, background, leaf=(60, 130, 50), noise=6.0, blur=1.0, shadow=None):
+    """Leaf of colour ``leaf`` with mottled texture on ``background``; optional cast shadow."""
+    h, w = mask.shape
+    img = np.empty((h, w, 3))
+    img[:] = background
+    img *= 1.0 - 0.15 * np.linspace(0, 1, w)[None, :, None]  # uneven lighting
+    if shadow is not None:
+        sh = ndimage.shift(mask.astype(float), shadow, order=0)
+        sh = ndimage.gaussian_filter(sh, 4.0)
+        img *= 1.0 - 0.45 * sh[..., None]
+    tex = ndimage.gaussian_filter(rng.normal(0, 1, (h, w)), 3.0)
+    tex = 1.0 + 0.6 * tex / tex.std() * 0.25
+    leaf_rgb = np.asarray(leaf, float)[None, None] * tex[..., None]
+    img = np.where(mask[..., None], leaf_rgb, img)
+    if blur:
+        img = ndimage.gaussian_filter(img, (blur, blur, 0))
+    img += rng.normal(0, noise, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+SYNTH = {
+    "white": dict(background=(245, 245, 240)),
+    "blue": dict(background=(20, 60, 220)),
+    "grey": dict(background=(128, 128, 128), leaf=(70, 150, 60)),
+    "shadow": dict(background=(225, 215, 200), leaf=(25, 60, 30), shadow=(12, 15)),
+    "noisy_blurred": dict(background=(240, 240, 235), noise=14.0, blur=2.0),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SYNTH))
+def test_synthetic_leaf_is_recovered(case, rng):
+    truth = leaf_mask((240, 320), (160, 120), 220, 110, 20, lobes=2 if case == "grey" else 0)
+    img = render(truth, rng, **SYNTH[case])
+    got = segment_leaf(img)
+    assert mask_iou(got, truth) >= 0.98
+
+
+def test_grabcut_refinement_keeps_the_leaf(rng):
+    truth = leaf_mask((200, 260), (130, 100), 180, 90, -30)
+    img = render(truth, rng, background=(240, 240, 235), blur=1.5)
+    got = segment_leaf(img, grabcut=True)
+    assert mask_iou(got, truth) >= 0.98
+
+
+def test_non_green_leaf_needs_background_method(rng):
+    truth = leaf_mask((200, 260), (130, 100), 180, 90, 10)
+    img = render(truth, rng, background=(240, 240, 235), leaf=(150, 90, 40))  # brown, dry leaf
+    got = segment_leaf(img, method="background")
+    assert mask_iou(got, truth) >= 0.98
+    got2 = segment_leaf(img, method="background", background=(240, 240, 235))
+    assert mask_iou(got2, truth) >= 0.98
+
+
+def test_seed_and_roi_choose_the_component(rng):
+    a = leaf_mask((200, 400), (100, 100), 160, 80, 90)
+    b = leaf_mask((200, 400), (300, 100), 120, 60, 90)  # the smaller leaf
+    img = render(a | b, rng, background=(245, 245, 240))
+    assert mask_iou(segment_leaf(img), a) >= 0.98  # largest
+    assert mask_iou(segment_leaf(img, seed=(300, 100)), b) >= 0.98
+    assert mask_iou(segment_leaf(img, roi=(220, 0, 400, 200)), b) >= 0.98
+    both = segment_leaf(img, component="all")
+    assert mask_iou(both, a | b) >= 0.98
+    comps = segment_components(img)
+    assert len(comps) == 2 and comps[0].sum() > comps[1].sum()
+
+
+def test_holes_in_a_leaf_are_filled(rng):
+    truth = leaf_mask((200, 260), (130, 100), 180, 90, 0)
+    img = render(truth, rng, background=(245, 245, 240))
+    img[95:105, 120:130] = (245, 245, 240)  # an insect hole
+    assert mask_iou(segment_leaf(img), truth) >= 0.99
+    assert not segment_leaf(img, fill_holes=False)[100, 125]
+
+
+def test_empty_scene_raises(rng):
+    img = np.clip(rng.normal(240, 3, (100, 120, 3)), 0, 255).astype(np.uint8)
+    with pytest.raises(WiltfitError, match="no leaf"):
+        segment_leaf(img)
+    assert segment_components(img) == []
+
+
+def test_bad_parameters_are_named(rng):
+    img = render(leaf_mask((80, 100), (50, 40), 60, 30, 0), rng, background=(245, 245, 240))
+    with pytest.raises(WiltfitError, match="method"):
+        segment_leaf(img, method="magic")
+    with pytest.raises(WiltfitError, match="component"):
+        segment_leaf(img, component="smallest")
+    with pytest.raises(WiltfitError, match="seed.*shape"):
+        segment_leaf(img, seed=(1, 2, 3))
+    with pytest.raises(WiltfitError, match="seed.*outside"):
+        segment_leaf(img, seed=(500, 2))
+    with pytest.raises(WiltfitError, match="roi.*shape"):
+        segment_leaf(img, roi=(0, 0, 10))
+    with pytest.raises(WiltfitError, match="roi"):
+        segment_leaf(img, roi=(50, 50, 50, 60))
+    with pytest.raises(WiltfitError, match="background"):
+        segment_leaf(img, method="background", background=(1, 2))
+
+
+# ------------------------------------------------------------------------------- real photos
+
+# Pixel boxes (u0, v0, u1, v1) read off the photos by eye: the pot body below the leaves, the
+# blue carrier under it, and the black cabinet frame columns; plus a box on the plant.
+CABINETS = {
+    "camelina_side_view_01_plantcv.jpg": dict(
+        pot=(750, 1155, 880, 1185), carrier=(690, 1195, 910, 1341),
+        frame=[(190, 0, 300, 1341), (1305, 0, 1430, 1341)], plant=(760, 540, 860, 1100),
+    ),
+    "camelina_side_view_02_plantcv.jpg": dict(
+        pot=(740, 1155, 880, 1185), carrier=(690, 1195, 910, 1341),
+        frame=[(190, 0, 300, 1341), (1305, 0, 1430, 1341)], plant=(600, 720, 880, 1120),
+    ),
+    "rosette_plant_side_view_plantcv.jpg": dict(
+        pot=(272, 402, 332, 470), carrier=(262, 478, 352, 508),
+        frame=[(85, 0, 122, 508), (508, 0, 551, 508)], plant=(200, 280, 380, 380),
+    ),
+}
+
+
+@pytest.fixture(scope="module")
+def cabinet_masks():
+    return {name: segment_leaf(PHOTOS / name, component="all") for name in CABINETS}
+
+
+@pytest.mark.parametrize("name", sorted(CABINETS))
+def test_cabinet_plant_mask_leaves_out_pot_carrier_and_frame(name, cabinet_masks):
+    m = cabinet_masks[name]
+    boxes = CABINETS[name]
+
+    def count(box):
+        u0, v0, u1, v1 = box
+        return int(m[v0:v1, u0:u1].sum())
+
+    assert count(boxes["pot"]) == 0
+    assert count(boxes["carrier"]) == 0
+    for f in boxes["frame"]:
+        assert count(f) == 0
+    u0, v0, u1, v1 = boxes["plant"]
+    inside = count(boxes["plant"])
+    assert inside >= 0.05 * (u1 - u0) * (v1 - v0)  # the plant is there
+    # and almost all of the mask is the plant, near the plant box
+    pad = 120 if m.shape[0] > 1000 else 60
+    near = m[max(0, v0 - pad) : v1 + pad, max(0, u0 - pad) : u1 + pad].sum()
+    assert near >= 0.97 * m.sum()
+
+
+def test_four_leaf_scan_yields_four_components():
+    comps = segment_components(PHOTOS / "tree_leaves_scan_four.jpg")
+    assert len(comps) == 4
+    # side by side, not overlapping, similar sizes
+    cols = sorted(np.nonzero(c)[1].mean() for c in comps)
+    assert np.all(np.diff(cols) > 100)
+    sizes = [int(c.sum()) for c in comps]
+    assert min(sizes) > 0.7 * max(sizes)
+
+
+def test_lobed_leaves_image_yields_three_components():
+    assert len(segment_components(PHOTOS / "lobed_leaves_white_bg_pliman.jpg")) == 3
+
+
+def test_blue_background_lesions_are_kept_in_the_leaf():
+    img = load_image(PHOTOS / "soybean_leaflet_blue_bg_pliman.jpg")
+    m = segment_leaf(img)
+    # the brown lesions lie inside the leaf: the mask is one solid blade without holes
+    assert ndimage.binary_fill_holes(m).sum() == m.sum()
+    blue = (img[..., 2] > 150) & (img[..., 2].astype(int) > img[..., 1].astype(int) + 60)
+    assert (m & blue).sum() < 0.005 * m.sum()
+    solidity_like = m.sum() / ndimage.binary_closing(m, iterations=15).sum()
+    assert solidity_like > 0.98  # no notches where lesions touch the margin
+
+
+def test_cast_shadow_is_left_out():
+    img = load_image(PHOTOS / "leaf_with_shadow_pliman.jpg")
+    m = segment_leaf(img)
+    # the shadow falls below the leaf (rows 205-235 at columns 60-300 are shadowed paper)
+    assert m[215:240, 60:300].mean() < 0.05
+    assert m[80:170, 40:300].mean() > 0.9

@@ -8,6 +8,16 @@ images are ``(H, W, 3)`` uint8 RGB arrays, pixel ``(u, v) = (column, row)``.
 from importlib.metadata import PackageNotFoundError, version as _version
 
 from ._errors import WiltfitError as WiltfitError
+from .animate import Wilt as Wilt, wilt as wilt, write_glb as write_glb
+from .collision import (
+    avoid_self_intersection as avoid_self_intersection,
+    self_intersections as self_intersections,
+)
+from .constraints import (
+    apply_constraints as apply_constraints,
+    constrained_pose as constrained_pose,
+    constraint_residuals as constraint_residuals,
+)
 from .images import load_image as load_image
 from .kinematics import pose as pose
 from .markers import (
@@ -17,6 +27,13 @@ from .markers import (
 )
 from .model import LeafModel as LeafModel
 from .outline import Outline as Outline
+from .plant import (
+    LeafInstance as LeafInstance,
+    Plant as Plant,
+    cucumber_plant as cucumber_plant,
+    strip_leaf as strip_leaf,
+)
+from .schedule import plant_schedule as plant_schedule, wilting_schedule as wilting_schedule
 from .scan import ScanTemplate as ScanTemplate, template_from_scan as template_from_scan
 from .segmentation import segment_components as segment_components, segment_leaf as segment_leaf
 from .silhouette import Silhouette as Silhouette

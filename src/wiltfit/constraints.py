@@ -34,8 +34,9 @@ from .kinematics import _as_down, _safe_norm, bone_rotation, check_tree, depth_l
 
 __all__ = ["apply_constraints", "constrained_pose", "constraint_residuals", "angle_triples"]
 
-# Bisection steps on t per joint: 2^-30 of the requested t, far below anything visible.
-_BISECT_STEPS = 30
+# Bisection steps on t per joint: 2^-16 (1.5e-5) of the requested t, below anything visible;
+# the result is safe whatever the count (only safe values are ever kept).
+_BISECT_STEPS = 16
 # The hard form keeps this much margin (cm, or in cos of the angle) inside the limit, so that a
 # pose recomputed from the returned t (in a different order of floating-point operations) still
 # satisfies the constraint.

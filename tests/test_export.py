@@ -38,6 +38,28 @@ def test_glb_embeds_the_texture(wilted, tmp_path):
     assert img is not None and img.size == m.texture.size
 
 
+def test_objs_in_one_folder_keep_their_own_textures(wilted, tmp_path):
+    from PIL import Image
+
+    m, mesh = wilted
+    other = LeafModel.from_preset("cucumber", length_cm=10.0)
+    assert np.asarray(other.texture).tobytes() != np.asarray(m.texture).tobytes()
+    save_mesh(mesh, tmp_path / "melon.obj")
+    save_mesh(other, tmp_path / "cucumber leaf.obj")
+    names = set(os.listdir(tmp_path))
+    assert {"melon.mtl", "melon_texture.png", "cucumber leaf.mtl", "cucumber_leaf_texture.png"} <= names
+    assert not [n for n in names if n.startswith("material")]
+    assert "map_Kd melon_texture.png" in (tmp_path / "melon.mtl").read_text()
+    for stem, model in [("melon", m), ("cucumber_leaf", other)]:
+        img = np.asarray(Image.open(tmp_path / f"{stem}_texture.png").convert("RGB"))
+        np.testing.assert_array_equal(img, np.asarray(model.texture.convert("RGB")))
+    back = trimesh.load(tmp_path / "melon.obj", process=False, force="mesh")
+    np.testing.assert_allclose(back.visual.uv, m.uv, atol=1e-6)
+    assert back.visual.material.image.size == m.texture.size
+    # the mesh that was saved is left as it was
+    assert mesh.visual.material.name != "melon_texture"
+
+
 def test_a_model_saves_its_rest_mesh(wilted, tmp_path):
     m, _ = wilted
     back = trimesh.load(save_mesh(m, tmp_path / "flat.ply"), process=False, force="mesh")

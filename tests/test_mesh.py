@@ -106,33 +106,86 @@ def test_subdivision_multiplies_faces_by_four_without_a_minimum(case):
     np.testing.assert_allclose(s2.vertices[s2.joint_vertex], sk.rest[:, :2], atol=1e-12)
 
 
+def edge_lengths(mesh, e):
+    return np.linalg.norm(mesh.vertices[e[:, 0]] - mesh.vertices[e[:, 1]], axis=1)
+
+
+def created_edges(mesh, sub):
+    """Edges of ``sub`` that are not edges of ``mesh`` (old vertices keep their indices)."""
+    old = set(map(tuple, edges_of(mesh.faces).tolist()))
+    e = edges_of(sub.faces)
+    return e[[tuple(x) not in old for x in e.tolist()]]
+
+
 def test_minimal_edge_length_limits_subdivision(case):
     outline, _, mesh = case
     e0 = edges_of(mesh.faces)
-    len0 = np.linalg.norm(mesh.vertices[e0[:, 0]] - mesh.vertices[e0[:, 1]], axis=1)
+    len0 = edge_lengths(mesh, e0)
     min_edge = 0.99 * float(np.median(len0)) / 2.0  # off the hex spacing: no ties at 2 * min
     s = subdivide(mesh, 1, min_edge)
     ratio = len(s.faces) / len(mesh.faces)
     assert 1.0 < ratio < 4.0
     check_mesh(outline, s)  # conforming: a T-junction would leave an interior boundary edge
-    # an edge is split iff it is longer than twice the minimum: the short ones survive whole,
-    # the long ones are replaced by two halves, none shorter than the minimum
+    # only edges longer than twice the minimum are split, each at its midpoint into two halves
+    # of at least the minimum; short edges and the long ones left whole survive
     e1 = set(map(tuple, edges_of(s.faces).tolist()))
     short = len0 <= 2 * min_edge
     assert all(tuple(e) in e1 for e in e0[short])
-    assert not any(tuple(e) in e1 for e in e0[~short])
+    kept = np.array([tuple(e) in e1 for e in e0.tolist()])
+    assert kept[~short].mean() < 1.0  # some long edges were split
     V0 = len(mesh.vertices)
     new_pts = s.vertices[V0:]
-    for a, b in e0[~short]:
+    assert len(new_pts) == int((~kept).sum())
+    for a, b in e0[~kept]:
         mid = (mesh.vertices[a] + mesh.vertices[b]) / 2
         m = V0 + int(np.argmin(np.linalg.norm(new_pts - mid, axis=1)))
         np.testing.assert_allclose(s.vertices[m], mid, atol=1e-12)
         for end in (a, b):
             assert tuple(sorted((end, m))) in e1
             assert np.linalg.norm(s.vertices[end] - s.vertices[m]) >= min_edge
+    # no edge the subdivision made is below the minimum
+    assert edge_lengths(s, created_edges(mesh, s)).min() >= min_edge - 1e-9
     # a minimum above every half-length stops subdivision entirely
     s_none = subdivide(mesh, 3, float(len0.max()))
     assert len(s_none.faces) == len(mesh.faces)
+
+
+@pytest.mark.parametrize("iterations", [1, 2])
+@pytest.mark.parametrize("min_edge", [0.3, 0.5])
+def test_subdivision_creates_no_edge_below_the_minimum(case, iterations, min_edge):
+    outline, sk, mesh = case
+    s = subdivide(mesh, iterations, min_edge)
+    assert len(s.faces) > len(mesh.faces)
+    created = created_edges(mesh, s)
+    assert len(created)
+    assert edge_lengths(s, created).min() >= min_edge - 1e-9
+    check_mesh(outline, s)
+    np.testing.assert_array_equal(s.vertices[: len(mesh.vertices)], mesh.vertices)
+    np.testing.assert_allclose(s.vertices[s.joint_vertex], sk.rest[:, :2], atol=1e-12)
+
+
+@pytest.mark.parametrize("iterations", [1, 2])
+def test_subdivision_grows_about_four_times_where_edges_are_long(case, iterations):
+    outline, _, mesh = case
+    min_edge = 0.01
+    s = subdivide(mesh, iterations, min_edge)
+    assert len(s.faces) >= 3.5**iterations * len(mesh.faces)
+    prev = subdivide(mesh, iterations - 1, min_edge)
+    assert len(s.faces) >= 3.5 * len(prev.faces)
+    assert edge_lengths(s, created_edges(mesh, s)).min() >= min_edge - 1e-9
+    check_mesh(outline, s)
+
+
+@pytest.mark.parametrize("name", ["cucumber", "watermelon"])
+def test_preset_models_subdivide_without_short_edges(name):
+    flat = LeafModel.from_preset(name, length_cm=12.0)
+    m = LeafModel.from_preset(name, length_cm=12.0, subdivisions=2, min_edge_cm=0.5)
+    assert len(flat.faces) < len(m.faces)
+    created = created_edges(flat.leaf_mesh, m.leaf_mesh)
+    assert edge_lengths(m.leaf_mesh, created).min() >= 0.5 - 1e-9
+    check_mesh(m.outline, m.leaf_mesh)
+    np.testing.assert_allclose(m.leaf_mesh.vertices[m.leaf_mesh.joint_vertex], m.skeleton.rest[:, :2], atol=1e-12)
+    assert m.uv.shape == (len(m.vertices), 2)
 
 
 def test_triangulation_without_skeleton_fills_the_blade():

@@ -7,6 +7,7 @@ reader never sees half a file and a failed export leaves nothing behind.
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -29,6 +30,28 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def _obj_name(stem: str) -> str:
+    """``stem`` made safe as an MTL material and texture file name (no spaces)."""
+    return re.sub(r"[^\w.-]", "_", stem) or "leaf"
+
+
+def _named_material(mesh, name: str):
+    """A copy of a textured mesh whose material is a ``SimpleMaterial`` called ``name``.
+
+    trimesh's OBJ export names the material, and so the texture image ``<name>.png``, after the
+    material (``material_0`` by default), so textured OBJs in one folder would share, and
+    overwrite, one texture file.
+    """
+    from trimesh.visual import TextureVisuals
+
+    mat = mesh.visual.material
+    mat = mat.to_simple() if hasattr(mat, "to_simple") else mat.copy()
+    mat.name = name
+    out = mesh.copy(include_cache=True, include_visual=False)
+    out.visual = TextureVisuals(uv=mesh.visual.uv, material=mat)
+    return out
+
+
 def save_mesh(mesh, path: str | os.PathLike) -> Path:
     """Write a mesh to PLY, OBJ or GLB, chosen by the file suffix, with its UVs.
 
@@ -38,8 +61,9 @@ def save_mesh(mesh, path: str | os.PathLike) -> Path:
         The mesh (a model's flat ``mesh`` if a :class:`wiltfit.LeafModel` is given).
         Coordinates are written as they are (cm, +Z up).
     path : str or path-like
-        Target file; ``.ply`` (UVs as vertex ``s, t``), ``.obj`` (with a ``.mtl`` and the
-        texture image beside it, if the mesh has one) or ``.glb`` (UVs and texture embedded).
+        Target file; ``.ply`` (UVs as vertex ``s, t``), ``.obj`` (with ``<stem>.mtl`` and the
+        texture image ``<stem>_texture.png`` beside it, if the mesh has one, so OBJs in one
+        folder keep their own textures) or ``.glb`` (UVs and texture embedded).
         The folder must exist.
 
     Returns
@@ -75,7 +99,8 @@ def save_mesh(mesh, path: str | os.PathLike) -> Path:
         has_tex = getattr(mesh.visual, "kind", None) == "texture" and mesh.visual.uv is not None
         if has_tex:
             text, files = export_obj(
-                mesh, include_texture=True, return_texture=True, mtl_name=f"{p.stem}.mtl"
+                _named_material(mesh, f"{_obj_name(p.stem)}_texture"),
+                include_texture=True, return_texture=True, mtl_name=f"{p.stem}.mtl",
             )
             for name, data in files.items():
                 _atomic_write(p.parent / name, data)

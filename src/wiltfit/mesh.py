@@ -10,15 +10,23 @@ dropped, so no triangle bridges a sinus between lobes. (``shapely.constrained_de
 cannot take interior points, which the joints need; this route needs no extra dependency.)
 
 Subdivision is the paper's 1→4 midpoint split with two parameters, iterations and a minimal
-edge length: an edge is split iff it is longer than ``2 * min_edge_cm``; a triangle with three
-split edges becomes four, with two becomes three, with one becomes two, so the mesh stays
-conforming (no T-junctions). Old vertices keep their indices.
+edge length, and creates no edge shorter than that minimum: an edge may be split only if it is
+longer than ``2 * min_edge_cm`` (so both halves are longer than the minimum); a triangle with
+three split edges becomes four, with two becomes three, with one becomes two, so the mesh stays
+conforming (no T-junctions). The new interior edges of a partly split triangle (the median to a
+lone midpoint; the midpoint-to-midpoint edge and trapezoid diagonal of a 1→3 split) can be
+short, so marks are dropped (in a failing triangle, the shortest marked edge whose removal mends
+it, else its shortest) until every triangle's split creates only edges of at least the minimum;
+marks only go, so this ends. A 1→3 split takes the valid diagonal giving better-shaped
+triangles. Where all edges are long every triangle splits 1→4. Old vertices keep their indices.
 
 Coordinates are centimetres in the leaf frame (flat, z = 0, base at the origin, midvein on +X).
 """
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -250,10 +258,11 @@ def subdivide(
     iterations : int
         Rounds of subdivision (>= 0).
     min_edge_cm : float
-        An edge is split only if it is longer than twice this, cm, so no split creates a half
-        edge shorter than ``min_edge_cm``. Triangles with two or one split edges are cut into
-        three or two; the short connecting edges this can create are the only edges below the
-        minimum.
+        Minimal edge length, cm: subdivision creates no edge shorter than this. An edge is split
+        only if it is longer than twice this, and not if a triangle beside it would then need an
+        interior edge (median, midpoint-to-midpoint edge or diagonal) below it; triangles with
+        two or one split edges are cut into three or two. Edges of the input shorter than the
+        minimum are kept as they are.
 
     Returns
     -------
@@ -273,44 +282,118 @@ def subdivide(
     return LeafMesh(v, f, mesh.joint_vertex)
 
 
+# Split patterns of one triangle, in local labels: corners 0, 1, 2, midpoints 3 (of edge 0-1),
+# 4 (of 1-2), 5 (of 2-0). Keyed by which of the edges (0-1, 1-2, 2-0) are split; each value lists
+# the options as (triangles, edges created inside the parent). A parent edge and its halves are
+# not "created" edges: a half is longer than the minimum because only edges longer than twice
+# it are split.
+_RAW_PATTERNS = {
+    (False, False, False): [[(0, 1, 2)]],
+    (True, True, True): [[(0, 3, 5), (3, 1, 4), (5, 4, 2), (3, 4, 5)]],
+    (True, False, False): [[(0, 3, 2), (3, 1, 2)]],
+    (False, True, False): [[(0, 1, 4), (0, 4, 2)]],
+    (False, False, True): [[(0, 1, 5), (5, 1, 2)]],
+    # two split edges: the cut-off corner plus either diagonal of the remaining trapezoid
+    (True, True, False): [[(3, 1, 4), (0, 3, 4), (0, 4, 2)], [(3, 1, 4), (0, 3, 2), (3, 4, 2)]],
+    (False, True, True): [[(4, 2, 5), (1, 4, 5), (1, 5, 0)], [(4, 2, 5), (1, 4, 0), (4, 5, 0)]],
+    (True, False, True): [[(5, 0, 3), (2, 5, 3), (2, 3, 1)], [(5, 0, 3), (2, 5, 1), (5, 3, 1)]],
+}
+_OUTER = {frozenset(e) for e in [(0, 1), (1, 2), (2, 0), (0, 3), (3, 1), (1, 4), (4, 2), (2, 5), (5, 0)]}
+
+
+def _inner_edges(tris):
+    es = {frozenset((t[i], t[(i + 1) % 3])) for t in tris for i in range(3)} - _OUTER
+    return sorted(tuple(sorted(e)) for e in es)
+
+
+_PATTERNS = {k: [(tris, _inner_edges(tris)) for tris in opts] for k, opts in _RAW_PATTERNS.items()}
+
+
+def _plan(P, marks: tuple[bool, bool, bool], min_edge: float):
+    """Best split of one triangle for a split pattern, or ``None`` if every option creates an
+    interior edge shorter than ``min_edge``.
+
+    ``P`` holds the corners and the three edge midpoints (local labels 0..5) as ``(x, y)``.
+    Among the valid options (for two split edges, the two diagonals of the trapezoid) the one
+    whose worst triangle is best shaped wins (shape ``4√3·area / Σ edge²``: 1 for an
+    equilateral triangle, 0 for a degenerate one), so no needless slivers are cut.
+    """
+    options = _PATTERNS[marks]
+    if all(marks):
+        # the three new edges join midpoints: each is half a split edge, so above the minimum
+        return options[0][0]
+    best, best_q = None, -1.0
+    for tris, inner in options:
+        if any(_dist(P[a], P[b]) < min_edge for a, b in inner):
+            continue
+        q = min(_quality(P[a], P[b], P[c]) for a, b, c in tris)
+        if q > best_q:
+            best, best_q = tris, q
+    return best
+
+
+def _dist(p, q) -> float:
+    return math.hypot(p[0] - q[0], p[1] - q[1])
+
+
+def _quality(a, b, c) -> float:
+    area = 0.5 * ((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+    s = _dist(a, b) ** 2 + _dist(b, c) ** 2 + _dist(c, a) ** 2
+    return 4.0 * math.sqrt(3.0) * area / s if s > 0 else 0.0
+
+
 def _subdivide_once(v: np.ndarray, f: np.ndarray, min_edge: float):
     e_all = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     edges, inv = np.unique(e_all, axis=0, return_inverse=True)
     inv = inv.reshape(3, -1).T  # (F, 3): edge id of (v0v1, v1v2, v2v0)
     length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
-    split = length > 2.0 * min_edge
-    if not split.any():
+    mark = length > 2.0 * min_edge  # every half edge is then longer than the minimum
+    if not mark.any():
+        return v, f, False
+    mids = 0.5 * (v[edges[:, 0]] + v[edges[:, 1]])
+    F = len(f)
+    faces_of_edge: list[list[int]] = [[] for _ in range(len(edges))]
+    for t in range(F):
+        for e in inv[t]:
+            faces_of_edge[e].append(t)
+    P = np.concatenate([v[f], mids[inv]], axis=1).tolist()  # (F, 6, 2): corners, midpoints
+    plan: list = [None] * F
+    # Drop marks until every triangle has a split that creates no edge below the minimum.
+    # Marks are only ever removed, so this ends; a triangle with no marks is always valid.
+    queue = deque(t for t in range(F) if mark[inv[t]].any())
+    queued = np.zeros(F, bool)
+    queued[list(queue)] = True
+    while queue:
+        t = queue.popleft()
+        queued[t] = False
+        m = tuple(mark[inv[t]].tolist())
+        plan[t] = _plan(P[t], m, min_edge)
+        if plan[t] is not None:
+            continue
+        # unmark one of this triangle's split edges: the shortest of those that leave it a
+        # valid split, else the shortest
+        best = None
+        for k in range(3):
+            if not m[k]:
+                continue
+            fixed = _plan(P[t], tuple(m[i] and i != k for i in range(3)), min_edge) is not None
+            key = (not fixed, length[inv[t, k]])
+            if best is None or key < best[0]:
+                best = (key, k)
+        e = inv[t, best[1]]
+        mark[e] = False
+        for u in faces_of_edge[e]:
+            if not queued[u]:
+                queued[u] = True
+                queue.append(u)
+    if not mark.any():
         return v, f, False
     mid_id = -np.ones(len(edges), np.int64)
-    mid_id[split] = len(v) + np.arange(split.sum())
-    v = np.concatenate([v, 0.5 * (v[edges[split, 0]] + v[edges[split, 1]])])
+    mid_id[mark] = len(v) + np.arange(mark.sum())
+    v = np.concatenate([v, mids[mark]])
     out = []
-    for tri, eid in zip(f, inv):
-        m = mid_id[eid]  # midpoints of (v0v1, v1v2, v2v0), -1 where not split
-        s = m >= 0
-        ns = int(s.sum())
-        if ns == 0:
-            out.append(tri)
-            continue
-        # rotate so the pattern is canonical
-        if ns == 3:
-            a, b, c = tri
-            ma, mb, mc = m
-            out += [(a, ma, mc), (ma, b, mb), (mc, mb, c), (ma, mb, mc)]
-            continue
-        if ns == 1:
-            r = int(np.nonzero(s)[0][0])  # split edge becomes (v0v1)
-        else:
-            r = (int(np.nonzero(~s)[0][0]) + 1) % 3  # unsplit edge becomes (v2v0)
-        a, b, c = np.roll(tri, -r)
-        ma, mb, mc = np.roll(m, -r)
-        if ns == 1:
-            out += [(a, ma, c), (ma, b, c)]
-        else:
-            out.append((ma, b, mb))
-            # quad a, ma, mb, c: cut along the shorter diagonal
-            if np.linalg.norm(v[a] - v[mb]) <= np.linalg.norm(v[ma] - v[c]):
-                out += [(a, ma, mb), (a, mb, c)]
-            else:
-                out += [(a, ma, c), (ma, mb, c)]
+    for t in range(F):
+        tris = plan[t] if mark[inv[t]].any() else _RAW_PATTERNS[(False, False, False)][0]
+        ids = np.concatenate([f[t], mid_id[inv[t]]])
+        out += [tuple(ids[list(tri)]) for tri in tris]
     return v, np.asarray(out, dtype=np.int64), True

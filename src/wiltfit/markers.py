@@ -470,8 +470,8 @@ def render_marker_image(
     cov = cv2.warpPerspective(np.full(paper.shape, 255, np.uint8), Hm, (W * f, H * f), flags=cv2.INTER_LINEAR, borderValue=0)
     bg = np.empty_like(hi)
     bg[:] = np.asarray(background, np.uint8)
-    alpha = cov.astype(np.float64)[:, :, None] / 255.0
-    hi = (alpha * hi + (1 - alpha) * bg).astype(np.float32)
+    alpha = cov.astype(np.float32)[:, :, None] / np.float32(255.0)
+    hi = alpha * hi.astype(np.float32) + (1 - alpha) * bg.astype(np.float32)
     img = cv2.resize(hi, (W, H), interpolation=cv2.INTER_AREA) if f > 1 else hi
     if blur_sigma > 0:
         img = cv2.GaussianBlur(img, (0, 0), float(blur_sigma))

@@ -130,3 +130,18 @@ def test_bad_mesh_input_raises_a_named_error():
         self_intersections(np.zeros((4, 3)), np.array([[0.0, 1, 2]]))
     with pytest.raises(WiltfitError, match="outside"):
         self_intersections(np.zeros((4, 3)), np.array([[0, 1, 7]]))
+
+
+def test_the_grid_finds_every_overlapping_box_pair_once(rng):
+    from wiltfit.collision import _candidate_pairs
+
+    for scale in (0.3, 3.0):  # small triangles, and big ones that span many cells
+        V = rng.uniform(0, 10, size=(400, 3))
+        F = rng.integers(0, 400, size=(300, 3))
+        T = V[F[:, :1]] + (V[F] - V[F[:, :1]]) * scale / 10
+        got = [tuple(p) for p in _candidate_pairs(T)]
+        lo, hi = T.min(1), T.max(1)
+        a, b = np.triu_indices(len(T), 1)
+        ov = np.all((lo[a] <= hi[b]) & (lo[b] <= hi[a]), axis=1)
+        assert len(got) == len(set(got))
+        assert set(got) == set(zip(a[ov].tolist(), b[ov].tolist()))

@@ -127,7 +127,7 @@ def wilt(
                 if self_intersections(V[k, vsl[i]], leaf.faces).shape[0]:
                     tu, v, _ = avoid_self_intersection(
                         leaf_fns[i], leaf.faces, t_prev[i], T[k, jsl[i]], parent=leaf.parent,
-                        vertex_joint=leaf.vertex_joint, steps=8,
+                        vertex_joint=leaf.vertex_joint, steps=6,
                     )
                     t_used[k, jsl[i]] = tu
                     V[k, vsl[i]] = v

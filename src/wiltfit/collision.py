@@ -50,7 +50,7 @@ def _candidate_pairs(tri: np.ndarray) -> np.ndarray:
     if nf < 2:
         return np.zeros((0, 2), dtype=np.int64)
     # cells at least as large as the typical box: a box then touches at most 2 cells per axis
-    cell = max(float(np.percentile((hi - lo).max(axis=1), 90)), 1e-9)
+    cell = max(float(np.percentile((hi - lo).max(axis=1), 95)), 1e-9)
     c_lo = np.floor((lo - lo.min(axis=0)) / cell).astype(np.int64)
     c_hi = np.floor((hi - lo.min(axis=0)) / cell).astype(np.int64)
     span = c_hi - c_lo + 1
@@ -79,17 +79,24 @@ def _candidate_pairs(tri: np.ndarray) -> np.ndarray:
     first = np.repeat(pos, count)
     step = np.arange(first.size) - np.repeat(np.cumsum(count) - count, count) + 1
     a, b = owners[first], owners[first + step]
-    lo_ab, hi_ab = np.minimum(a, b), np.maximum(a, b)
-    codes = [lo_ab[lo_ab != hi_ab] * nf + hi_ab[lo_ab != hi_ab]]
-    for i in np.nonzero(big)[0]:
-        j = np.nonzero(np.all((lo[i] <= hi) & (lo <= hi[i]), axis=1))[0]
-        j = j[j != i]
-        codes.append(np.minimum(i, j) * nf + np.maximum(i, j))
-    code = np.unique(np.concatenate(codes))
-    pairs = np.stack([code // nf, code % nf], axis=1)
-    a, b = pairs[:, 0], pairs[:, 1]
+    # a pair sharing several cells is kept only in the cell holding the low corner of the two
+    # boxes' overlap, so every pair comes out once, without a sort
+    home = np.floor((np.maximum(lo[a], lo[b]) - lo.min(axis=0)) / cell).astype(np.int64)
+    here = keys[first]
+    keep = ((home[:, 0] * dims[1] + home[:, 1]) * dims[2] + home[:, 2]) == here
+    a, b = a[keep], b[keep]
     overlap = np.all((lo[a] <= hi[b]) & (lo[b] <= hi[a]), axis=1)
-    return pairs[overlap]
+    pairs = [np.stack([np.minimum(a, b)[overlap], np.maximum(a, b)[overlap]], axis=1)]
+    big_idx = np.nonzero(big)[0]
+    for chunk in np.array_split(big_idx, max(1, big_idx.size * nf // 2_000_000 + 1)):
+        if chunk.size == 0:
+            continue
+        hit = np.all((lo[chunk, None] <= hi[None]) & (lo[None] <= hi[chunk, None]), axis=2)
+        i, j = np.nonzero(hit)
+        i = chunk[i]
+        keep = (i != j) & (~big[j] | (i < j))  # two big boxes: once
+        pairs.append(np.stack([np.minimum(i, j)[keep], np.maximum(i, j)[keep]], axis=1))
+    return np.concatenate(pairs)
 
 
 def _segments_cross_triangles(p0, p1, tri) -> np.ndarray:

@@ -104,6 +104,8 @@ def test_a_strong_curl_comes_out_intersection_free():
     assert len(reference_intersections(V2, LEAF.faces)) == 0
     np.testing.assert_allclose(V2, deform(tu)[1], atol=1e-12)  # the mesh is the corrected pose
     assert np.all(tu <= t + 1e-12) and tu[1:].max() > 0.3  # cut back, not frozen at rest
+    # the correction goes to the joints that caused the piercing; the others keep their move
+    assert np.any(np.isclose(tu[1:], t[1:])) and np.any(tu[1:] < t[1:] - 0.05)
 
 
 def test_a_wilting_curl_is_intersection_free_at_every_frame():

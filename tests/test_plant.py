@@ -4,6 +4,8 @@ import jax
 import numpy as np
 import pytest
 
+import wiltfit
+
 from wiltfit import WiltfitError
 from wiltfit.animate import wilt
 from wiltfit.plant import LeafInstance, Plant, cucumber_plant, strip_leaf
@@ -57,19 +59,21 @@ def test_300_frames_have_nothing_nan_and_keep_the_droop_limit_in_the_world(plant
         P = posed_joints_world(leaf, result.t[:, sl])
         drop = leaf.position[2] - P[..., 2]
         assert drop.max() <= DROOP + 1e-6
-    # the unconstrained wilt would go past it
-    free = wilt(plant, T[-1:], avoid_collisions=False)
+    # the requested schedule alone would go past it
     low = plant.leaves[0]
-    P = posed_joints_world(low, free.t[:, plant.joint_slices[0]])
+    P = posed_joints_world(low, T[:, plant.joint_slices[0]])
     assert (low.position[2] - P[..., 2]).max() > DROOP + 0.5
 
 
-def posed_joints_world(leaf, T):
-    import wiltfit
+# one compiled pose per skeleton size: rest, tree (traced: the scan path) and down are arguments
+_pose_frames = jax.jit(jax.vmap(
+    lambda rest, parent, t, down: wiltfit.pose(rest, parent, t, down=down)[0],
+    in_axes=(None, None, 0, None)))
 
-    f = jax.jit(jax.vmap(lambda t: wiltfit.pose(leaf.rest, jax.numpy.asarray(leaf.parent), t,
-                                                down=leaf.down)[0]))
-    return leaf.position + np.asarray(f(T)) @ leaf.rotation.T
+
+def posed_joints_world(leaf, T):
+    P = _pose_frames(leaf.rest, jax.numpy.asarray(leaf.parent), T, leaf.down)
+    return leaf.position + np.asarray(P) @ leaf.rotation.T
 
 
 def test_an_inclined_turned_leaf_hangs_along_world_down_at_t_one():

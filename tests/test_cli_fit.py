@@ -165,12 +165,15 @@ def test_outputs_per_contract_with_the_fit_stubbed(case_dir, tmp_path, monkeypat
     assert stub.calls == [dict(px_per_cm=tr["px_per_cm"], base=(30.0, 50.0), view="side", solver="levenberg-marquardt")]
 
 
-def test_a_fit_that_does_not_converge_exits_2_and_keeps_old_results(case_dir, tmp_path, monkeypatch, capsys):
+def test_reruns_replace_results_and_a_fit_that_does_not_converge_exits_2_keeping_them(case_dir, tmp_path, monkeypatch, capsys):
     import wiltfit.fit
 
     monkeypatch.setattr(wiltfit.fit, "fit_photo", _stub_fit(), raising=False)
     out = tmp_path / "out"
     assert _run(_fit_argv(case_dir, out)) == 0
+    first = (out / "fit.json").stat().st_mtime_ns
+    assert _run(_fit_argv(case_dir, out)) == 0  # a second run replaces the results
+    assert (out / "fit.json").stat().st_mtime_ns != first
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     capsys.readouterr()
     monkeypatch.setattr(wiltfit.fit, "fit_photo", _stub_fit(converged=False), raising=False)
@@ -237,17 +240,10 @@ def test_fit_outputs_are_readable(fitted):
     assert len(mesh.faces) > 50 and np.all(np.isfinite(mesh.vertices))
 
 
-def test_second_run_replaces_the_outputs_and_uses_the_cache(fitted, case_dir, tmp_path_factory):
-    import os
-
+def test_fit_fills_the_persistent_compilation_cache(fitted, tmp_path_factory):
     rc, out = fitted
     cache = tmp_path_factory.getbasetemp() / "jax-cache"
     assert rc == 0 and cache.is_dir() and any(cache.iterdir())
-    before = (out / "fit.json").stat().st_mtime_ns
-    os.environ["WILTFIT_CACHE_DIR"] = str(cache)
-    assert main(_fit_argv(case_dir, out)) == 0
-    assert (out / "fit.json").stat().st_mtime_ns != before
-    assert sorted(p.name for p in out.iterdir()) == ["fit.json", "leaf.glb", "overlay.png"]
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
 
 
@@ -261,12 +257,11 @@ def test_photo_without_the_leaf_exits_2_and_writes_nothing(fitted, case_dir, tmp
     bad = tmp_path / "square.png"
     cv2.imwrite(str(bad), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     out = tmp_path / "out"
-    argv = _fit_argv(case_dir, out, **{"--base": "40,80"})
+    argv = _fit_argv(case_dir, out)
     argv[2] = str(bad)
-    _assert_one_line_error(capsys, main(argv), "converge")
+    _assert_one_line_error(capsys, _run(argv), "converge")
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["square.png"]
-
 
 
 def test_overlay_figure_is_written_atomically(case_dir, tmp_path):

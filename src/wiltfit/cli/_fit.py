@@ -165,7 +165,7 @@ def _target_mask(res, photo, base, view):
         return getattr(m, "mask", m)
     from ..segmentation import segment_leaf
 
-    return segment_leaf(photo, seed=base)
+    return segment_leaf(photo)  # as fit_photo does
 
 
 def run(args: argparse.Namespace) -> int:

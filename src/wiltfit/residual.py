@@ -1,0 +1,237 @@
+"""The silhouette residual: how far a projected leaf is from a photo's silhouette, in pixels.
+
+Both directions of a chamfer, differentiable and cheap enough for Levenberg–Marquardt:
+
+- **model ⊂ silhouette**: the target's signed distance (px, negative inside) sampled bilinearly at
+  every projected model point, passed through a softplus so that points inside cost ~nothing;
+- **silhouette ⊂ model**: for samples of the silhouette (boundary and interior), the distance to
+  the nearest projected model point, made robust (Cauchy) so that a stem or a speck of
+  segmentation noise does not drag the leaf.
+
+A :class:`ViewTarget` holds one photo's silhouette in fixed-size arrays (the signed distance on a
+``grid × grid`` patch around the silhouette, a fixed number of samples), so that every photo of any
+size goes through the same compiled function. It is built once with NumPy/OpenCV; the residual
+itself is pure JAX. Pixels are ``(u, v) = (column, row)``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float
+
+from ._errors import WiltfitError
+from .camera import OrthographicCamera, PinholeCamera
+
+__all__ = ["ViewTarget", "signed_distance", "silhouette_residual", "sample_sdf", "DEFAULTS"]
+
+#: Sizes of a :class:`ViewTarget` (fixed, so that one compiled residual serves every photo).
+DEFAULTS = dict(grid=96, n_boundary=160, n_interior=96)
+
+
+def signed_distance(mask: Bool[np.ndarray, "H W"]) -> Float[np.ndarray, "H W"]:
+    """Signed distance to the silhouette's edge, px: negative inside, positive outside.
+
+    Measured from pixel centres to the boundary half a pixel away, so that it changes sign
+    between an inside and an outside pixel.
+    """
+    import cv2
+
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return (np.where(m > 0, 0.5 - inside, outside - 0.5)).astype(float)
+
+
+def _check_mask(mask) -> np.ndarray:
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise WiltfitError(f"mask must have shape (H, W); got ndim {m.ndim}")
+    if m.shape[0] < 4 or m.shape[1] < 4:
+        raise WiltfitError(f"mask must be at least 4x4 px; got {m.shape}")
+    if m.dtype != bool:
+        raise WiltfitError(f"mask must be a bool array; got dtype {m.dtype}")
+    if m.sum() < 10:
+        raise WiltfitError(f"mask must contain a silhouette (>= 10 px); it has {int(m.sum())}")
+    return m
+
+
+class ViewTarget(eqx.Module):
+    """One photo's silhouette and camera, in fixed-size arrays for the residual.
+
+    Attributes
+    ----------
+    sdf : (G, G) float
+        Signed distance (px, negative inside) at the centres of a square grid over the
+        silhouette's neighbourhood.
+    origin : (2,) float
+        Pixel ``(u, v)`` of grid cell ``[0, 0]``.
+    cell : () float
+        Grid spacing, px.
+    samples : (K, 2) float
+        Pixels on the silhouette (boundary first, then interior).
+    weights : (K,) float
+        Weight of each sample (they sum to 1 within boundary and within interior samples).
+    camera : OrthographicCamera or PinholeCamera
+        The photo's camera; its anchor is the first guess of the leaf base's pixel.
+    shape : tuple of int
+        ``(H, W)`` of the photo (static).
+    """
+
+    sdf: Float[Array, "G G"]
+    origin: Float[Array, "2"]
+    cell: Float[Array, ""]
+    samples: Float[Array, "K 2"]
+    weights: Float[Array, " K"]
+    camera: OrthographicCamera | PinholeCamera
+    shape: tuple[int, int] = eqx.field(static=True)
+
+    @classmethod
+    def from_mask(
+        cls,
+        mask: Bool[np.ndarray, "H W"],
+        camera,
+        *,
+        sdf: Float[np.ndarray, "H W"] | None = None,
+        grid: int = DEFAULTS["grid"],
+        n_boundary: int = DEFAULTS["n_boundary"],
+        n_interior: int = DEFAULTS["n_interior"],
+        seed: int = 0,
+    ) -> "ViewTarget":
+        """Build from a boolean silhouette (NumPy/OpenCV, outside traced code).
+
+        Parameters
+        ----------
+        mask : (H, W) bool
+            The leaf's silhouette in the photo.
+        camera : OrthographicCamera or PinholeCamera
+            The photo's camera, anchored at (a guess of) the leaf base's pixel.
+        sdf : (H, W) float, optional
+            Signed distance of ``mask`` in px (negative inside), e.g. ``Silhouette.sdf``;
+            computed when absent.
+        grid, n_boundary, n_interior : int
+            Array sizes; keep the defaults to share one compiled residual across photos.
+        seed : int
+            Seed for the choice of interior samples.
+        """
+        import cv2
+
+        m = _check_mask(mask)
+        if not isinstance(camera, (OrthographicCamera, PinholeCamera)):
+            raise WiltfitError(f"camera must be an OrthographicCamera or PinholeCamera; got {type(camera).__name__}")
+        H, W = m.shape
+        if sdf is None:
+            sdf = signed_distance(m)
+        else:
+            sdf = np.asarray(sdf, dtype=float)
+            if sdf.shape != m.shape:
+                raise WiltfitError(f"sdf must have the mask's shape {m.shape}; got {sdf.shape}")
+        rows, cols = np.nonzero(m)
+        u0, u1, v0, v1 = cols.min(), cols.max(), rows.min(), rows.max()
+        span = max(u1 - u0, v1 - v0) + 1.0
+        side = 1.5 * span + 8.0
+        cu, cv_ = 0.5 * (u0 + u1), 0.5 * (v0 + v1)
+        cell = side / grid
+        origin = np.array([cu - 0.5 * side + 0.5 * cell, cv_ - 0.5 * side + 0.5 * cell])
+        gu = origin[0] + cell * np.arange(grid)
+        gv = origin[1] + cell * np.arange(grid)
+        mapx, mapy = np.meshgrid(gu, gv)
+        # Inside the photo: bilinear resample of the exact SDF. Outside it: distance to the
+        # photo's border added to the border's value (the silhouette never extends beyond).
+        cx, cy = np.clip(mapx, 0, W - 1), np.clip(mapy, 0, H - 1)
+        patch = cv2.remap(sdf.astype(np.float32), cx.astype(np.float32), cy.astype(np.float32), cv2.INTER_LINEAR)
+        patch = patch.astype(float) + np.hypot(mapx - cx, mapy - cy)
+
+        contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        boundary = np.concatenate([c[:, 0, :] for c in contours]).astype(float)
+        # evenly along the contour(s), by index
+        pick = np.linspace(0, boundary.shape[0], n_boundary, endpoint=False).astype(int)
+        bsamp = boundary[pick]
+        rng = np.random.default_rng(seed)
+        inner = np.c_[cols, rows].astype(float)
+        core = sdf[rows, cols] < -1.0  # skip the rim: the boundary samples cover it
+        if core.sum() >= n_interior:
+            inner = inner[core]
+        isamp = inner[rng.choice(inner.shape[0], n_interior, replace=inner.shape[0] < n_interior)]
+        samples = np.concatenate([bsamp, isamp])
+        weights = np.concatenate([np.full(n_boundary, 1.0 / n_boundary), np.full(n_interior, 1.0 / n_interior)])
+        return cls(
+            jnp.asarray(patch),
+            jnp.asarray(origin),
+            jnp.asarray(cell),
+            jnp.asarray(samples),
+            jnp.asarray(weights),
+            camera,
+            shape=(int(H), int(W)),
+        )
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.samples.shape[-2])
+
+
+def sample_sdf(target: ViewTarget, pixels: Float[Array, "k 2"]) -> Float[Array, " k"]:
+    """The target's signed distance (px) at arbitrary pixels, bilinear; beyond the grid, the
+    grid's edge value plus the distance to it. Differentiable in ``pixels``."""
+    G = target.sdf.shape[-1]
+    g = (pixels - target.origin) / target.cell  # (col, row) in grid cells
+    gc = jnp.clip(g, 0.0, G - 1.0)
+    val = jax.scipy.ndimage.map_coordinates(target.sdf, [gc[:, 1], gc[:, 0]], order=1, mode="nearest")
+    beyond = g - gc
+    extra = jnp.sqrt(jnp.sum(beyond * beyond, axis=-1) + 1e-12) - 1e-6
+    return val + target.cell * extra
+
+
+def _cauchy(r, c):
+    return c * jnp.sqrt(jnp.log1p((r / c) ** 2))
+
+
+def silhouette_residual(
+    pixels: Float[Array, "n 2"],
+    target: ViewTarget,
+    *,
+    sharpness: float = 1.0,
+    robust_px: Float[ArrayLike, ""] = 40.0,
+    floor_px: float = 1.0,
+    margin_px: float = 0.0,
+) -> Float[Array, " r"]:
+    """Residual vector (px) between projected model points and one silhouette.
+
+    The first ``n`` entries are ``softplus(sharpness (sdf(p) - margin_px)) / sharpness / sqrt(n)`` for the
+    projected model points ``p`` (zero-ish inside the silhouette, the distance outside); the
+    next ``K`` are ``sqrt(w_k) · ρ(d_k)`` where ``d_k`` is the distance from silhouette sample
+    ``k`` to its nearest model point and ``ρ`` a Cauchy function with scale ``robust_px``.
+    Its sum of squares is a mean-square distance in px². Pure JAX.
+
+    Parameters
+    ----------
+    pixels : (n, 2) float
+        Projected model points (mesh vertices), px.
+    target : ViewTarget
+        The silhouette.
+    sharpness : float
+        1/px; how quickly the inside penalty vanishes.
+    robust_px : float
+        Scale of the robust loss on the coverage distances, px.
+    floor_px : float
+        Coverage distances below about this count as covered (model points are a few px
+        apart), px.
+    margin_px : float
+        Model points up to about this far outside the rim's pixel centres count as inside, px.
+    """
+    n = pixels.shape[0]
+    sd = sample_sdf(target, pixels)
+    # a pixel-centre point of the silhouette's rim has sd = -0.5; the edge is half a pixel out
+    r_in = jax.nn.softplus(sharpness * (sd - margin_px)) / sharpness / jnp.sqrt(float(n))
+    # nearest model point of each sample, chosen without derivatives (the derivative of a hard
+    # min is that of the nearest pair anyway), so a Jacobian costs K pairs, not K x n
+    p_ng = jax.lax.stop_gradient(pixels)
+    d2 = jnp.sum((target.samples[:, None, :] - p_ng[None, :, :]) ** 2, axis=-1)
+    near = pixels[jnp.argmin(d2, axis=1)]
+    dmin = jnp.sqrt(jnp.sum((target.samples - near) ** 2, axis=-1) + 0.25)
+    # a sample within ~floor_px of a model point is covered (points are a few px apart)
+    dmin = jax.nn.softplus(sharpness * (dmin - floor_px)) / sharpness + 1e-3
+    r_cov = jnp.sqrt(0.5 * target.weights) * _cauchy(dmin, robust_px)
+    return jnp.concatenate([r_in, r_cov])

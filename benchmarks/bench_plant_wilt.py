@@ -152,6 +152,20 @@ def main() -> None:
     print(f"ratio paper / wiltfit           : {PAPER_S / steady:8.1f}x")
     print(f"ratio paper / wiltfit incl. compile: {PAPER_S / (first):8.1f}x")
 
+    # Not part of the job above: what one self-intersection check of the whole plant costs.
+    from wiltfit.collision import self_intersections
+
+    V = np.asarray(V_jax)
+    sample = range(0, FRAMES, 30)
+    t0 = time.perf_counter()
+    hits = 0
+    for k in sample:
+        for leaf, sl in zip(plant.leaves, plant.vertex_slices):
+            hits += len(self_intersections(V[k, sl], leaf.faces))
+    check = (time.perf_counter() - t0) / len(sample)
+    print(f"self-intersection check (grid) : {check * 1e3:9.1f} ms per plant frame "
+          f"({hits} piercing pairs over {len(sample)} sampled frames, before avoidance)")
+
 
 if __name__ == "__main__":
     main()

@@ -81,6 +81,24 @@ def test_synth_writes_a_complete_case(case_dir):
     assert len(tr["t"]) == len(tr["joints_world"]) and tr["view"] == "side"
 
 
+def test_synth_both_views_are_one_leaf(tmp_path):
+    assert _run(["-q", "synth", "--out", str(tmp_path / "d"), "--n", "1", "--seed", "4", "--view", "both", "--size", "160,128"]) == 0
+    dirs = sorted(p.name for p in (tmp_path / "d").iterdir())
+    assert dirs == ["case_004_side", "case_004_top"]
+    side, top = (_truth(tmp_path / "d" / n) for n in dirs)
+    assert side["t"] == top["t"] and (side["view"], top["view"]) == ("side", "top")
+
+
+@pytest.mark.parametrize(
+    "argv, word",
+    [(["--size", "12"], "--size"), (["--n", "0"], "--n"), (["--single", "--n", "2"], "--single")],
+)
+def test_synth_bad_arguments_exit_2(tmp_path, capsys, argv, word):
+    rc = _run(["synth", "--out", str(tmp_path / "d"), *argv])
+    _assert_one_line_error(capsys, rc, word)
+    assert not (tmp_path / "d").exists()
+
+
 @pytest.mark.parametrize(
     "over, words",
     [

@@ -338,7 +338,9 @@ class Plant:
                                visual=trimesh.visual.TextureVisuals(uv=uv))
 
 
-def cucumber_plant(*, length_cm: float = 12.0, target_vertices: int = 4000) -> Plant:
+def cucumber_plant(
+    *, length_cm: float = 12.0, target_vertices: int = 4000, binding: str = "nearest"
+) -> Plant:
     """Three cucumber leaves of different skeletons on a stem, like the paper's Figure 7.
 
     The leaves are :class:`wiltfit.LeafModel` cucumber presets of different lengths and width
@@ -353,6 +355,8 @@ def cucumber_plant(*, length_cm: float = 12.0, target_vertices: int = 4000) -> P
         Length of the lowest (largest) leaf, cm; the others are 85 % and 70 % of it.
     target_vertices : int
         Approximate total number of leaf vertices.
+    binding : {"nearest", "smooth"}
+        Binding of the leaf meshes (the paper's banding is ``"nearest"``).
     """
     from .model import LeafModel
 
@@ -370,7 +374,8 @@ def cucumber_plant(*, length_cm: float = 12.0, target_vertices: int = 4000) -> P
     leaves = []
     for k, (s, w, h) in enumerate(zip(scales, widths, heights)):
         L = length_cm * s
-        model = LeafModel.from_preset("cucumber", length_cm=L, width_cm=w * L, spacing_cm=spacing * L)
+        model = LeafModel.from_preset("cucumber", length_cm=L, width_cm=w * L,
+                                      spacing_cm=spacing * L, binding=binding)
         az = 137.5 * k
         r = 0.3 * np.array([np.cos(np.radians(az)), np.sin(np.radians(az)), 0.0])
         leaves.append(LeafInstance.from_model(

@@ -29,6 +29,8 @@ def register(subparsers) -> None:
                    help="maximal droop below the leaf base, cm (default: 60%% of the leaf length)")
     p.add_argument("--min-angle-deg", type=float, default=120.0,
                    help="minimal included angle between adjacent bones of a vein (default 120)")
+    p.add_argument("--binding", default="nearest",
+                   help="vertex binding: nearest (the paper's banding) or smooth")
     p.add_argument("--no-collisions", action="store_true", help="skip self-intersection avoidance")
     p.add_argument("--fps", type=float, default=30.0, help="playback frames per second (default 30)")
     p.add_argument("--out", default="wiltfit-animate", help="output folder (default wiltfit-animate)")
@@ -71,9 +73,9 @@ def run(args: argparse.Namespace) -> int:
     droop = 0.6 * args.length_cm if args.max_droop_cm is None else args.max_droop_cm
     show = not getattr(args, "quiet", False)
     if args.plant:
-        plant = cucumber_plant(length_cm=args.length_cm)
+        plant = cucumber_plant(length_cm=args.length_cm, binding=args.binding)
     else:
-        model = LeafModel.from_preset(args.preset, length_cm=args.length_cm)
+        model = LeafModel.from_preset(args.preset, length_cm=args.length_cm, binding=args.binding)
         plant = Plant((LeafInstance.from_model(model, name=args.preset),))
     T = plant_schedule(plant.leaves, args.frames, speed=args.speed, t_final=args.t_final)
     log.info("wilting %d leaf(s), %d vertices, %d frames", len(plant.leaves), plant.n_vertices,

@@ -94,6 +94,60 @@ NOTEBOOKS["01_model_tour"] = [
     ),
 ]
 
+NOTEBOOKS["05_plant_animation"] = [
+    new_markdown_cell(
+        "# 05 · Animating a wilting plant\n\n"
+        "The paper's §7: several leaf instances on a stem, wilting from the leaf margins toward the "
+        "base, lower leaves before upper ones. Constraints keep the wilt physical (a maximal droop, a "
+        "minimal angle between bones) and self-intersection avoidance cuts back moves that would make "
+        "a leaf pierce itself."
+    ),
+    new_code_cell(SETUP),
+    new_code_cell(
+        "from wiltfit import animate, plant, schedule\n"
+        "p = plant.cucumber_plant(length_cm=12.0, target_vertices=1500)\n"
+        "print(len(p.leaves), 'leaves,', p.n_vertices, 'leaf vertices,', p.n_joints, 'joints')"
+    ),
+    new_markdown_cell("## A schedule: t of every joint over time"),
+    new_code_cell(
+        "n_frames = 40\n"
+        "T = schedule.plant_schedule(p.leaves, n_frames, t_final=0.3)\n"
+        "fig, ax = plt.subplots(figsize=(7, 3.5))\n"
+        "for k, sl in enumerate(p.joint_slices):\n"
+        "    leaf = p.leaves[k]\n"
+        "    tip = sl.start + int(np.argmax(np.linalg.norm(leaf.rest, axis=1)))\n"
+        "    base_child = sl.start + 1\n"
+        "    ax.plot(T[:, tip], label=f'leaf {k}: tip joint')\n"
+        "    ax.plot(T[:, base_child], '--', label=f'leaf {k}: first joint')\n"
+        "ax.set_xlabel('frame'); ax.set_ylabel('t'); ax.legend(fontsize=7, ncol=2)\n"
+        "plt.show()"
+    ),
+    new_markdown_cell(
+        "## Wilt the plant\nWith a maximal droop of 8 cm and at least 120° between adjacent bones."
+    ),
+    new_code_cell(
+        "result = animate.wilt(p, T, max_droop_cm=8.0, min_angle_deg=120.0, avoid_collisions=False)\n"
+        "print('frames', result.n_frames, 'vertices per frame', result.vertices.shape[1])\n"
+        "fig = plt.figure(figsize=(12, 4))\n"
+        "for k, frame in enumerate((0, n_frames // 2, n_frames - 1)):\n"
+        "    ax = fig.add_subplot(1, 3, k + 1, projection='3d')\n"
+        "    wiltfit.plotting.plot_leaf(result.mesh(frame), ax=ax, title=f'frame {frame}')\n"
+        "    ax.view_init(elev=15, azim=-60)\n"
+        "plt.show()"
+    ),
+    new_markdown_cell(
+        "## Export the animation\nOne GLB whose wilting plays in any glTF viewer (morph targets), and a "
+        "GIF preview."
+    ),
+    new_code_cell(
+        "glb = animate.write_glb(OUT / 'plant_wilt.glb', result)\n"
+        "gif = animate.write_preview(OUT / 'plant_wilt.gif', result, n_images=12, size=240)\n"
+        "print(glb.name, glb.stat().st_size // 1024, 'KiB;', gif.name, gif.stat().st_size // 1024, 'KiB')\n"
+        "from IPython.display import Image\n"
+        "Image(filename=str(gif))"
+    ),
+]
+
 
 def main():
     for name, cells in NOTEBOOKS.items():

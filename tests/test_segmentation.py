@@ -34,7 +34,7 @@ def render(mask, rng, *, background, leaf=(60, 130, 50), noise=6.0, blur=1.0, sh
     if shadow is not None:
         sh = ndimage.shift(mask.astype(float), shadow, order=0)
         sh = ndimage.gaussian_filter(sh, 4.0)
-        img *= 1.0 - 0.45 * sh[..., None]
+        img *= 1.0 - 0.3 * sh[..., None]
     tex = ndimage.gaussian_filter(rng.normal(0, 1, (h, w)), 3.0)
     tex = 1.0 + 0.6 * tex / tex.std() * 0.25
     leaf_rgb = np.asarray(leaf, float)[None, None] * tex[..., None]

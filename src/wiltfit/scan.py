@@ -83,23 +83,13 @@ class ScanTemplate:
     petiole_px: Float[np.ndarray, "k 2"] = field(default_factory=lambda: np.zeros((0, 2)))
     venation_kw: dict = field(default_factory=dict)
 
-    @property
-    def _rot(self) -> np.ndarray:
-        d = (self.tip_px - self.base_px) * np.array([1.0, -1.0])
-        c, s = d / np.linalg.norm(d)
-        return np.array([[c, s], [-s, c]])  # view → leaf frame
-
     def pixel_to_leaf(self, uv: Float[np.ndarray, "k 2"]) -> Float[np.ndarray, "k 2"]:
         """Scan pixels ``(u, v)`` → leaf-frame points ``(x, y)``, cm."""
-        uv = _check_points(uv, "uv")
-        view = (uv - self.base_px) * np.array([1.0, -1.0]) / self.px_per_cm
-        return view @ self._rot.T
+        return _Frame(self.base_px, self.tip_px, self.px_per_cm).pixel_to_leaf(_check_points(uv, "uv"))
 
     def leaf_to_pixel(self, xy_cm: Float[np.ndarray, "k 2"]) -> Float[np.ndarray, "k 2"]:
         """Leaf-frame points ``(x, y)`` in cm → scan pixels ``(u, v)``."""
-        xy = _check_points(xy_cm, "xy_cm")
-        view = xy @ self._rot
-        return view * self.px_per_cm * np.array([1.0, -1.0]) + self.base_px
+        return _Frame(self.base_px, self.tip_px, self.px_per_cm).leaf_to_pixel(_check_points(xy_cm, "xy_cm"))
 
     @property
     def length_cm(self) -> float:
@@ -248,7 +238,11 @@ def find_base_tip(
     info["depth"] = depth
     base_end = None
     if max(depth) > _SINUS_DEPTH and min(depth) < 0.5 * max(depth):
-        base_end = contour[ip] if depth[0] > depth[1] else contour[im]
+        end = contour[ip] if depth[0] > depth[1] else contour[im]
+        # the bottom of the notch: the deepest boundary point near where the axis meets it
+        near = np.flatnonzero(np.linalg.norm(contour - end, axis=1) < 0.1 * length_sym)
+        d_near = _hull_depth(contour[near], hull)
+        base_end = contour[near[int(np.argmax(d_near))]]
         info["rule"] = "sinus"
     else:
         c = pts.mean(axis=0)
@@ -307,13 +301,13 @@ def find_base_tip(
                     base = np.array([cu.mean(), cv.mean()])
     bcont = Silhouette(blade).contours[0]
     base = bcont[int(np.argmin(np.linalg.norm(bcont - base, axis=1)))]
-    tip = _visible_tip(bcont, base)
+    tip = _visible_tip(bcont, base, 0.5)
     info["petiole"] = petiole
     info["blade"] = blade
     return base, tip, info
 
 
-def _visible_tip(contour: np.ndarray, base: np.ndarray) -> np.ndarray:
+def _visible_tip(contour: np.ndarray, base: np.ndarray, margin: float = 1.5) -> np.ndarray:
     """The boundary point farthest from the base that the base sees along a straight line.
 
     The midvein runs straight from base to tip in the leaf frame, so it must stay on the blade;
@@ -321,18 +315,18 @@ def _visible_tip(contour: np.ndarray, base: np.ndarray) -> np.ndarray:
     """
     import shapely
 
-    # 1.5 px inside the margin, so the line stays on the blade after resampling to feature points
-    poly = shapely.Polygon(contour).buffer(-1.5)
+    # ``margin`` px inside the leaf margin, so the line stays on the blade after resampling
+    poly = shapely.Polygon(contour).buffer(-margin)
     if poly.is_empty:
         poly = shapely.Polygon(contour)
     dist = np.linalg.norm(contour - base, axis=1)
     order = np.argsort(dist)[::-1]
     for start in range(0, len(order), 256):
         idx = order[start : start + 256]
-        # Both ends lie on the margin: test the segment less 3 px at each end.
+        # Both ends lie on the margin: test the segment less 2 margins at each end.
         p = contour[idx]
         u = (p - base) / np.maximum(np.linalg.norm(p - base, axis=1, keepdims=True), 1e-9)
-        lines = shapely.linestrings(np.stack([base + 3.0 * u, p - 3.0 * u], 1))
+        lines = shapely.linestrings(np.stack([base + 2 * margin * u, p - 2 * margin * u], 1))
         ok = shapely.covers(poly, lines)
         if ok.any():
             return contour[idx[int(np.argmax(ok))]]
@@ -412,6 +406,64 @@ def _midvein(left: np.ndarray, right: np.ndarray, length: float, m: int, poly) -
         if poly.buffer(1e-6 * length).covers(shapely.LineString(straight)):
             return straight
     return mid
+
+
+def _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name):
+    """Split a counter-clockwise boundary ring (px) at base ``ib`` and tip ``it`` into an
+    :class:`Outline` in the leaf frame (cm); returns it with the base and tip pixels."""
+    import shapely
+
+    base_px, tip_px = cont[ib].copy(), cont[it].copy()
+    # Contours run counter-clockwise on screen, which is counter-clockwise in the view frame
+    # (u, -v) too: going from the base counter-clockwise passes the right (-Y) side first.
+    if it > ib:
+        right_px = cont[ib : it + 1]
+        left_px = np.vstack([cont[it:], cont[: ib + 1]])[::-1]
+    else:
+        right_px = np.vstack([cont[ib:], cont[: it + 1]])
+        left_px = cont[it : ib + 1][::-1]
+    frame = _Frame(base_px, tip_px, s)
+    left = frame.pixel_to_leaf(left_px)
+    right = frame.pixel_to_leaf(right_px)
+    length = float(np.linalg.norm(frame.pixel_to_leaf(tip_px)[0]))
+    keep_tol = 0.75 / s  # 0.75 px
+    left = _feature_points(left, n_points, keep_tol)
+    right = _feature_points(right, n_points, keep_tol)
+    left[0] = right[0] = (0.0, 0.0)
+    left[-1] = right[-1] = (length, 0.0)
+    ring = np.concatenate([right, left[::-1][1:-1]])
+    poly = shapely.Polygon(ring)
+    if not poly.is_valid:
+        poly = shapely.make_valid(poly)
+        if poly.geom_type != "Polygon":
+            poly = max(getattr(poly, "geoms", [poly]), key=lambda g: g.area)
+    mid = _midvein(left, right, length, midvein_points, poly)
+    outline = Outline(left, right, mid, name=name)
+    try:
+        outline.validate()
+    except WiltfitError as e:
+        raise WiltfitError(f"could not make an outline from the scan: {e}") from None
+    return outline, base_px, tip_px
+
+
+class _Frame:
+    """Scan pixels <-> leaf frame for a base and tip pixel and a scale (see ScanTemplate)."""
+
+    def __init__(self, base_px, tip_px, px_per_cm):
+        self.base_px = np.asarray(base_px, float)
+        self.tip_px = np.asarray(tip_px, float)
+        self.px_per_cm = float(px_per_cm)
+        d = (self.tip_px - self.base_px) * np.array([1.0, -1.0])
+        c, sn = d / np.linalg.norm(d)
+        self.rot = np.array([[c, sn], [-sn, c]])  # view -> leaf frame
+
+    def pixel_to_leaf(self, uv):
+        view = (np.asarray(uv, float) - self.base_px) * np.array([1.0, -1.0]) / self.px_per_cm
+        return view @ self.rot.T
+
+    def leaf_to_pixel(self, xy):
+        view = np.asarray(xy, float) @ self.rot
+        return view * self.px_per_cm * np.array([1.0, -1.0]) + self.base_px
 
 
 def template_from_scan(
@@ -501,60 +553,27 @@ def template_from_scan(
     if leaf.sum() < 50:
         raise WiltfitError(f"the leaf in the scan has only {int(leaf.sum())} px; too small")
 
-    auto_base, auto_tip, info = find_base_tip(leaf, img)
+    auto_base, _, info = find_base_tip(leaf, img)
     blade = info["blade"] if base is None else leaf
     petiole = info["petiole"] if base is None else np.zeros_like(leaf)
     cont = Silhouette(blade).contours[0]
     if base is None:
         base = auto_base
-    if tip is None:
-        tip = auto_tip if info["blade"] is blade else cont[
-            int(np.argmax(np.linalg.norm(cont - base, axis=1)))
-        ]
     ib = int(np.argmin(np.linalg.norm(cont - base, axis=1)))
-    it = int(np.argmin(np.linalg.norm(cont - tip, axis=1)))
-    base_px, tip_px = cont[ib].copy(), cont[it].copy()
-    if ib == it or np.linalg.norm(tip_px - base_px) < 2.0:
-        raise WiltfitError("base and tip fall on the same point of the leaf boundary")
-
-    # Split the ring at base and tip. Contours run counter-clockwise on screen, which is
-    # counter-clockwise in the view frame (u, -v) too: going from the base CCW we pass the
-    # right (-Y) side to reach the tip.
-    k = len(cont)
-    if it > ib:
-        right_px = cont[ib : it + 1]
-        left_px = np.vstack([cont[it:], cont[: ib + 1]])[::-1]
+    if tip is not None:
+        candidates = [tip]
     else:
-        right_px = np.vstack([cont[ib:], cont[: it + 1]])
-        left_px = cont[it : ib + 1][::-1]
-    del k
-
-    tpl = ScanTemplate(
-        outline=Outline(np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[0.0, 0.0], [1.0, 0.0]]),
-                        np.array([[0.0, 0.0], [1.0, 0.0]])),
-        image=img, mask=blade, leaf_mask=leaf, venation="pinnate",
-        base_px=base_px, tip_px=tip_px, px_per_cm=s,
-    )
-    left = tpl.pixel_to_leaf(left_px)
-    right = tpl.pixel_to_leaf(right_px)
-    length = float(np.linalg.norm(tpl.pixel_to_leaf(tip_px)[0]))
-    keep_tol = 0.75 / s  # 0.75 px
-    left = _feature_points(left, n_points, keep_tol)
-    right = _feature_points(right, n_points, keep_tol)
-    left[0] = right[0] = (0.0, 0.0)
-    left[-1] = right[-1] = (length, 0.0)
-    ring = np.concatenate([right, left[::-1][1:-1]])
-    poly = shapely.Polygon(ring)
-    if not poly.is_valid:
-        poly = shapely.make_valid(poly)
-        if poly.geom_type != "Polygon":
-            poly = max(getattr(poly, "geoms", [poly]), key=lambda g: g.area)
-    mid = _midvein(left, right, length, midvein_points, poly)
-    outline = Outline(left, right, mid, name=name)
-    try:
-        outline.validate()
-    except WiltfitError as e:
-        raise WiltfitError(f"could not make an outline from the scan: {e}") from None
+        # The straight midvein must stay on the blade once the boundary is resampled into
+        # feature points: try the farthest visible tip with growing margins.
+        candidates = [_visible_tip(cont, cont[ib], margin) for margin in (0.5, 1.5, 3.0)]
+    for k, cand in enumerate(candidates):
+        it = int(np.argmin(np.linalg.norm(cont - cand, axis=1)))
+        if ib == it or np.linalg.norm(cont[it] - cont[ib]) < 2.0:
+            raise WiltfitError("base and tip fall on the same point of the leaf boundary")
+        outline, base_px, tip_px = _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name)
+        straight = shapely.LineString([outline.base, outline.tip])
+        if k == len(candidates) - 1 or outline.shapely().buffer(1e-6 * outline.length).covers(straight):
+            break
 
     if venation is None:
         solidity = float(blade.sum()) / max(

@@ -37,7 +37,7 @@ METHODS = ("auto", "green", "exg", "lab", "background")
 
 # Floors under the Otsu thresholds: an image with no plant in it must give an (almost) empty mask,
 # not the greener half of the backdrop. Values are in the units of each index.
-_FLOOR = {"green": 12.0, "exg": 0.06, "lab": 6.0, "background": 18.0, "chroma": 10.0}
+_FLOOR = {"green": 12.0, "exg": 0.06, "lab": 6.0, "background": 18.0}
 # A border ring counts as a uniform backdrop if its colours spread less than this (Lab ΔE, the
 # of the distance to their median).
 _UNIFORM_BORDER_DE = 22.0
@@ -159,9 +159,12 @@ def _raw_mask(image, method, background) -> np.ndarray:
     if background is not None or spread < _UNIFORM_BORDER_DE:
         # Uniform backdrop: anything clearly unlike it is foreground too, but only where it
         # touches green tissue (lesions, glossy highlights), not dust or the scanner lid edge.
-        # "Unlike" in chroma, not lightness: a cast shadow is the backdrop's colour, darker.
-        cd = _shadow_invariant_distance(image, background)
-        far = cd > _otsu(cd, _FLOOR["chroma"])
+        # A cast shadow is the backdrop's colour, somewhat darker: unlike it in lightness only
+        # (ΔE below 30, lightness 0.4-0.95 of the backdrop's). Darker grey or brown tissue
+        # (a petiole) is kept.
+        cd, ratio = _shadow_invariant_distance(image, background)
+        shadow = (cd < 8.0) & (ratio > 0.4) & (ratio < 0.95) & (dist < 30.0)
+        far = (dist > _otsu(dist, _FLOOR["background"])) & ~shadow
         grown = _keep_touching(mask | far, mask)
         # A large gain is not leaf margin or lesions but soil, a pot or a tray around a plant.
         if grown.sum() <= (1.0 + _MAX_BACKGROUND_GAIN) * mask.sum():
@@ -169,8 +172,9 @@ def _raw_mask(image, method, background) -> np.ndarray:
     return mask
 
 
-def _shadow_invariant_distance(image, background=None) -> np.ndarray:
-    """Distance in Lab (a*, b*) from the backdrop's chroma scaled to each pixel's lightness.
+def _shadow_invariant_distance(image, background=None) -> tuple[np.ndarray, np.ndarray]:
+    """Distance in Lab (a*, b*) from the backdrop's chroma scaled to each pixel's lightness,
+    and each pixel's lightness relative to the backdrop.
 
     Shading a surface scales its a* and b* roughly with L*, so a shadow on the backdrop stays
     near ``ab_ref * L / L_ref`` while a leaf, a lesion or a highlight does not.
@@ -183,7 +187,7 @@ def _shadow_invariant_distance(image, background=None) -> np.ndarray:
     scale = lab[..., 0] / max(float(ref[0]), 1.0)
     da = lab[..., 1] - ref[1] * scale
     db = lab[..., 2] - ref[2] * scale
-    return np.hypot(da, db)
+    return np.hypot(da, db), scale
 
 
 def _green_mask(image) -> np.ndarray:

@@ -1,0 +1,222 @@
+"""Leaf templates from flat scans: outline, base/tip, venation, frames, and LeafModel.from_scan."""
+
+import numpy as np
+import pytest
+import shapely
+from skimage.draw import polygon as draw_polygon
+
+from conftest import PHOTOS
+from wiltfit import LeafModel, WiltfitError
+from wiltfit.images import load_image
+from wiltfit.outline import preset
+from wiltfit.scan import template_from_scan
+from wiltfit.segmentation import segment_components
+from wiltfit.silhouette import Silhouette, mask_iou
+
+# The LeafArea scans are A4 pages at 823 px across 21.0 cm.
+A4_PX_PER_CM = 823 / 21.0
+PLIMAN_PX_PER_CM = 40.0  # scale not recorded; any value serves the pixel-space checks
+
+# Hand-labelled base (petiole junction) and tip pixels, read off the photos by eye. Leaves in
+# multi-leaf images are picked by the column of their centroid. Tips that curl sideways (two
+# in these scans) are not labelled: the template's tip there is where the curl begins. The
+# ivy-like leaf's base sinus has a flat bottom about 20 px wide; the junction (143, 216) is
+# where the petiole's colour shows, 8 px (4 % of the length) from the deepest point that the
+# template takes, so that base is checked at 5 %.
+TRUTH = {
+    "single_01": dict(base=(367, 1052), tip=(380, 93)),
+    "single_02": dict(base=(108, 1062)),
+    "four_a": dict(base=(76, 200), tip=(88, 776)),
+    "four_b": dict(base=(271, 163), tip=(334, 792)),
+    "four_c": dict(base=(496, 212), tip=(522, 787)),
+    "four_d": dict(base=(692, 212)),
+    "soybean": dict(base=(194, 536), tip=(250, 15)),
+    "lobed_ivy": dict(base=(143, 216), tip=(146, 15), base_tol=0.05),
+    "lobed_palmate": dict(base=(410, 239), tip=(395, 19)),
+    "lobed_cordate": dict(base=(638, 238), tip=(635, 15)),
+}
+SINGLE = {
+    "single_01": ("tree_leaf_scan_single_01.jpg", A4_PX_PER_CM),
+    "single_02": ("tree_leaf_scan_single_02.jpg", A4_PX_PER_CM),
+    "soybean": ("soybean_leaflet_blue_bg_pliman.jpg", PLIMAN_PX_PER_CM),
+    "shadow": ("leaf_with_shadow_pliman.jpg", PLIMAN_PX_PER_CM),
+}
+MULTI = {
+    "four": ("tree_leaves_scan_four.jpg", A4_PX_PER_CM, ["four_a", "four_b", "four_c", "four_d"]),
+    "lobed": ("lobed_leaves_white_bg_pliman.jpg", PLIMAN_PX_PER_CM, ["lobed_ivy", "lobed_palmate", "lobed_cordate"]),
+}
+LOBED = ["lobed_ivy", "lobed_palmate", "lobed_cordate"]
+
+
+@pytest.fixture(scope="module")
+def scans():
+    """name -> (image, px_per_cm, kwargs for template_from_scan / from_scan, template)."""
+    out = {}
+    for name, (fn, s) in SINGLE.items():
+        img = load_image(PHOTOS / fn)
+        out[name] = (img, s, {}, template_from_scan(img, px_per_cm=s))
+    for _, (fn, s, names) in MULTI.items():
+        img = load_image(PHOTOS / fn)
+        comps = sorted(segment_components(img), key=lambda m: np.nonzero(m)[1].mean())
+        for name, m in zip(names, comps):
+            out[name] = (img, s, {"mask": m}, template_from_scan(img, px_per_cm=s, mask=m))
+    return out
+
+
+@pytest.fixture(scope="module")
+def models(scans):
+    out = {}
+    for name, (img, s, kw, tpl) in scans.items():
+        out[name] = LeafModel.from_scan(img, px_per_cm=s, venation_kw=tpl.venation_kw or None, **kw)
+    return out
+
+
+def mesh_pixels(tpl, model):
+    v = tpl.leaf_to_pixel(np.asarray(model.mesh.vertices)[:, :2])
+    return v, np.asarray(model.mesh.faces)
+
+
+def raster(shape, pts, faces):
+    m = np.zeros(shape, bool)
+    for f in faces:
+        rr, cc = draw_polygon(pts[f, 1], pts[f, 0], shape=shape)
+        m[rr, cc] = True
+    return m
+
+
+@pytest.mark.parametrize("name", sorted(TRUTH) + ["shadow"])
+def test_template_mesh_covers_the_leaf_mask(name, scans, models):
+    img, s, kw, tpl = scans[name]
+    pts, faces = mesh_pixels(tpl, models[name])
+    covered = raster(tpl.mask.shape, pts, faces)
+    assert mask_iou(covered, tpl.mask) >= 0.97
+    # the petiole cut off at the base is a small part of the leaf
+    assert mask_iou(covered, tpl.leaf_mask) >= 0.97
+
+
+@pytest.mark.parametrize("name", LOBED)
+def test_lobed_leaves_keep_their_lobes(name, scans, models):
+    img, s, kw, tpl = scans[name]
+    pts, faces = mesh_pixels(tpl, models[name])
+    # no triangle bridges a sinus: every pixel of every triangle is on the leaf or within
+    # 1.5 px of its edge (a triangle across a sinus would reach far into the background)
+    sdf = Silhouette(tpl.mask).sdf
+    for f in faces:
+        one = raster(tpl.mask.shape, pts, f[None])
+        if one.any():
+            assert sdf[one].max() <= 1.5
+    # and the deep notches of the leaf are in the mesh outline too
+    mesh_poly = shapely.union_all([shapely.Polygon(pts[f]) for f in faces])
+    ring = tpl.leaf_to_pixel(tpl.outline.polygon())
+    leaf_poly = shapely.Polygon(np.argwhere(tpl.mask)[:, ::-1]).convex_hull  # hull of the leaf
+
+    def notches(poly):
+        gaps = shapely.convex_hull(poly).difference(poly)
+        return sum(g.area > 0.01 * poly.area for g in getattr(gaps, "geoms", [gaps]))
+
+    mask_poly = shapely.Polygon(Silhouette(tpl.mask).contours[0])
+    assert notches(mesh_poly) == notches(mask_poly) >= 2
+    assert shapely.Polygon(ring).area <= leaf_poly.area
+
+
+@pytest.mark.parametrize("name", sorted(TRUTH))
+def test_base_and_tip_are_found_within_three_percent_of_length(name, scans):
+    tpl = scans[name][3]
+    L = np.linalg.norm(tpl.tip_px - tpl.base_px)
+    t = TRUTH[name]
+    assert np.linalg.norm(tpl.base_px - t["base"]) <= t.get("base_tol", 0.03) * L
+    if "tip" in t:
+        assert np.linalg.norm(tpl.tip_px - t["tip"]) <= 0.03 * L
+
+
+def test_venation_type_follows_the_blade(scans):
+    for name in LOBED:
+        assert scans[name][3].venation == "actinodromous"
+    for name in ("single_01", "single_02", "four_a", "soybean"):
+        assert scans[name][3].venation == "pinnate"
+
+
+def test_leaf_frame_conventions(scans):
+    tpl = scans["soybean"][3]  # upright: base at the bottom, tip at the top of the scan
+    o = tpl.outline
+    assert np.allclose(o.base, 0) and abs(o.tip[1]) < 1e-9 and o.tip[0] > 0
+    assert np.allclose(tpl.pixel_to_leaf(tpl.base_px), 0, atol=1e-9)
+    assert np.allclose(tpl.pixel_to_leaf(tpl.tip_px), [[o.length, 0]], atol=1e-9)
+    uv = np.array([[10.0, 20.0], [300.5, 111.25]])
+    assert np.allclose(tpl.leaf_to_pixel(tpl.pixel_to_leaf(uv)), uv)
+    # the leaf's left (+Y) is on the left of the scan when the tip points up (image up = +Y)
+    left_px = tpl.leaf_to_pixel(o.left[1:-1])
+    assert np.mean(left_px[:, 0] < tpl.base_px[0]) > 0.9
+    assert np.all(o.left[1:-1, 1] >= -1e-6) and np.all(o.right[1:-1, 1] <= 1e-6)
+    # lengths scale with px_per_cm
+    assert abs(o.length - np.linalg.norm(tpl.tip_px - tpl.base_px) / tpl.px_per_cm) < 1e-9
+
+
+def test_texture_uvs_map_vertices_onto_the_leaf_in_the_scan(scans, models):
+    img, s, kw, tpl = scans["single_01"]
+    m = models["single_01"]
+    uv = np.asarray(m.uv)
+    H, W = img.shape[:2]
+    px = np.column_stack([uv[:, 0] * W, (1 - uv[:, 1]) * H])
+    iu = np.clip(np.round(px[:, 0]).astype(int), 0, W - 1)
+    iv = np.clip(np.round(px[:, 1]).astype(int), 0, H - 1)
+    # every vertex lands on the leaf or on its margin (boundary vertices sit on pixel edges)
+    assert Silhouette(tpl.leaf_mask).sdf[iv, iu].max() <= 1.0
+    # and the base vertex on the base pixel
+    assert np.linalg.norm(px[0] - tpl.base_px) < 1e-6 * W
+
+
+def render_flat_leaf(outline, px_per_cm, angle_deg, offset, shape, rng):
+    """A preset outline drawn into a scan at a known pose; returns image and true base/tip px."""
+    a = np.radians(angle_deg)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+    def to_px(xy):
+        view = xy @ rot.T * px_per_cm
+        return np.column_stack([view[:, 0] + offset[0], -view[:, 1] + offset[1]])
+
+    ring = to_px(outline.polygon())
+    m = np.zeros(shape, bool)
+    rr, cc = draw_polygon(ring[:, 1], ring[:, 0], shape=shape)
+    m[rr, cc] = True
+    img = np.where(m[..., None], np.array([60, 135, 50]), np.array([242, 242, 236])).astype(float)
+    img += rng.normal(0, 4, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8), to_px(outline.base[None])[0], to_px(outline.tip[None])[0], m
+
+
+@pytest.mark.parametrize("name,angle", [("cucumber", 70.0), ("watermelon", -20.0)])
+def test_synthetic_scan_recovers_the_outline(name, angle, rng):
+    truth = preset(name, length_cm=10.0)
+    img, base, tip, m = render_flat_leaf(truth, 20.0, angle, (200, 220), (440, 420), rng)
+    tpl = template_from_scan(img, px_per_cm=20.0)
+    assert np.linalg.norm(tpl.base_px - base) <= 0.03 * 200
+    assert np.linalg.norm(tpl.tip_px - tip) <= 0.03 * 200
+    assert abs(tpl.outline.length / 10.0 - 1) < 0.03
+    assert abs(tpl.outline.area / truth.area - 1) < 0.03
+    assert tpl.venation == "actinodromous"
+    # given base and tip are used (snapped onto the boundary)
+    tpl2 = template_from_scan(img, px_per_cm=20.0, base=base, tip=tip, venation="pinnate")
+    assert np.linalg.norm(tpl2.base_px - base) < 2 and np.linalg.norm(tpl2.tip_px - tip) < 2
+    assert tpl2.venation == "pinnate"
+
+
+def test_bad_scan_arguments_raise(rng):
+    img, base, tip, m = render_flat_leaf(preset("cucumber", length_cm=5.0), 10.0, 0.0, (60, 80), (160, 160), rng)
+    with pytest.raises(WiltfitError, match="px_per_cm"):
+        template_from_scan(img, px_per_cm=0)
+    with pytest.raises(WiltfitError, match="px_per_cm"):
+        template_from_scan(img, px_per_cm="ten")
+    with pytest.raises(WiltfitError, match="base.*shape"):
+        template_from_scan(img, px_per_cm=10, base=(1, 2, 3))
+    with pytest.raises(WiltfitError, match="tip.*outside"):
+        template_from_scan(img, px_per_cm=10, tip=(500, 10))
+    with pytest.raises(WiltfitError, match="venation"):
+        template_from_scan(img, px_per_cm=10, venation="parallel")
+    with pytest.raises(WiltfitError, match="n_points"):
+        template_from_scan(img, px_per_cm=10, n_points=2)
+    with pytest.raises(WiltfitError, match="same point"):
+        template_from_scan(img, px_per_cm=10, base=base, tip=base)
+    with pytest.raises(WiltfitError, match="mask.*shape"):
+        template_from_scan(img, px_per_cm=10, mask=np.ones((5, 5), bool))
+    with pytest.raises(WiltfitError, match="no leaf"):
+        template_from_scan(np.full((50, 50, 3), 240, np.uint8), px_per_cm=10)

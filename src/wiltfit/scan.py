@@ -12,11 +12,15 @@ turned and moved (a rigid motion, no mirror) so the base is at the origin and th
 leaf's left (+Y) is then the side that lies counter-clockwise of the base→tip direction in the
 view, i.e. on the left of an observer looking along the midvein from base to tip at the scan.
 
-How the base and tip are found. The leaf's axis is its axis of mirror symmetry (the line that
-maximises the IoU of the mask with its own reflection). Of the two ends of the leaf on that axis,
-the base is (1) the end sitting in a notch (the sinus of a cordate or lobed leaf), else (2) the
-end carrying a thin stalk (the petiole), else (3) the blunter end: leaf tips are acute or
-acuminate more often than bases. The tip is the point of the leaf farthest from the base.
+How the base and tip are found (:func:`find_base_tip`). If an end of the leaf's mirror-symmetry
+axis sits in a notch, the base is the bottom of that sinus (cordate and lobed leaves). Otherwise,
+of the two ends of the principal axis, the base is the end that is clearly less green (a brown
+or woody petiole), else the end holding more of the leaf's area (tips are acute or acuminate
+more often than bases). A petiole there is cut off and the base put where it met the blade. The
+tip is the blade's point farthest from the base that the base sees in a straight line (the
+midvein runs straight from base to tip). This works on the shipped scans with elongated,
+cordate and lobed leaves; it can pick the wrong end of an elliptic leaf whose base is not
+browner or broader than its tip — pass ``base=`` and ``tip=`` there.
 """
 
 from __future__ import annotations
@@ -69,7 +73,8 @@ class ScanTemplate:
     px_per_cm : float
         Scan scale.
     petiole_px : (k, 2) float
-        The petiole's centre line from the base outward, ``(u, v)`` px (empty if none found).
+        Pixels of the petiole that was cut off, ordered from the base outward and thinned to
+        about 20, ``(u, v)`` px (empty if no petiole was found or the base was given).
     """
 
     outline: Outline
@@ -617,8 +622,7 @@ def _lateral_ends(outline: Outline, per_side: int) -> np.ndarray | None:
     lines = shapely.linestrings(np.stack([np.zeros_like(ring) + 1e-6 * ring, ring], 1))
     visible = shapely.covers(poly.buffer(1e-6 * outline.length), lines)
     # Segments hugging the margin count only if their inner part is on the blade too.
-    mids = shapely.points(0.98 * ring)
-    visible &= shapely.covers(inner, mids) | ~np.isfinite(ring[:, 0])
+    visible &= shapely.covers(inner, shapely.points(0.98 * ring))
     ang = np.degrees(np.arctan2(ring[:, 1], ring[:, 0]))
     dist = np.linalg.norm(ring, axis=1)
     out = {}

@@ -509,10 +509,11 @@ def segment_leaf(
         )
     lab, n = ndimage.label(mask)
     if seed is not None:
-        k = lab[int(round(sv)) if round(sv) < h else h - 1, int(round(su)) if round(su) < w else w - 1]
-        if k == 0:
-            dist, (iv, iu) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
-            k = lab[iv[int(sv), int(su)], iu[int(sv), int(su)]]
+        r, c = min(int(round(sv)), h - 1), min(int(round(su)), w - 1)
+        k = lab[r, c]
+        if k == 0:  # just off the leaf: the nearest component
+            _, (iv, iu) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
+            k = lab[iv[r, c], iu[r, c]]
         return lab == k
     if component == "all":
         return mask

@@ -84,6 +84,7 @@ def test_seed_and_roi_choose_the_component(rng):
     img = render(a | b, rng, background=(245, 245, 240))
     assert mask_iou(segment_leaf(img), a) >= 0.98  # largest
     assert mask_iou(segment_leaf(img, seed=(300, 100)), b) >= 0.98
+    assert mask_iou(segment_leaf(img, seed=(300, 185)), b) >= 0.98  # just off it: the nearest
     assert mask_iou(segment_leaf(img, roi=(220, 0, 400, 200)), b) >= 0.98
     both = segment_leaf(img, component="all")
     assert mask_iou(both, a | b) >= 0.98

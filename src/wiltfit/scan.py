@@ -25,7 +25,9 @@ browner or broader than its tip — pass ``base=`` and ``tip=`` there.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from jaxtyping import Bool, Float, UInt8
@@ -508,7 +510,7 @@ def template_from_scan(
     mask : (H, W) bool, optional
         Use this leaf mask instead of segmenting the image.
     name : str
-        Label for the outline.
+        Label for the outline; default the file's name for a path, else ``"scan"``.
     **segment_kwargs
         Passed to :func:`wiltfit.segmentation.segment_leaf`.
 
@@ -529,6 +531,8 @@ def template_from_scan(
     from .silhouette import Silhouette, _check_mask
 
     img = load_image(image)
+    if name == "scan" and isinstance(image, (str, os.PathLike)):
+        name = Path(image).stem
     h, w = img.shape[:2]
     try:
         s = float(px_per_cm)

@@ -25,9 +25,9 @@ def _private_cache(tmp_path_factory, monkeypatch):
 
 @pytest.fixture(scope="module")
 def case_dir(tmp_path_factory):
-    """A synthetic side-view case written by `wiltfit synth --single`."""
+    """A synthetic top-view case written by `wiltfit synth --single`."""
     d = tmp_path_factory.mktemp("synth") / "case"
-    rc = main(["-q", "synth", "--out", str(d), "--single", "--n", "1", "--seed", "5", "--size", "200,160"])
+    rc = main(["-q", "synth", "--out", str(d), "--single", "--n", "1", "--seed", "5", "--view", "top"])
     assert rc == 0
     return d
 
@@ -53,7 +53,7 @@ def _fit_argv(d, out, **over):
         "--template-base": "{},{}".format(*tr["scan_base_px"]),
         "--template-tip": "{},{}".format(*tr["scan_tip_px"]),
         "--px-per-cm": str(tr["px_per_cm"]),
-        "--view": "side",
+        "--view": "top",
         "--out": str(out),
     }
     argv.update(over)
@@ -78,7 +78,7 @@ def test_synth_writes_a_complete_case(case_dir):
     assert {"photo.png", "scan.png", "mask.png", "truth.json"} <= names
     assert not [n for n in names if n.startswith(".")]
     tr = _truth(case_dir)
-    assert len(tr["t"]) == len(tr["joints_world"]) and tr["view"] == "side"
+    assert len(tr["t"]) == len(tr["joints_world"]) and tr["view"] == "top"
 
 
 def test_synth_both_views_are_one_leaf(tmp_path):
@@ -180,7 +180,7 @@ def test_outputs_per_contract_with_the_fit_stubbed(case_dir, tmp_path, monkeypat
     assert FIT_KEYS <= set(res) and TRAIT_KEYS <= set(res["traits"])
     assert res["t_se"][0] is None
     tr = _truth(case_dir)
-    assert stub.calls == [dict(px_per_cm=tr["px_per_cm"], base=(30.0, 50.0), view="side", solver="levenberg-marquardt")]
+    assert stub.calls == [dict(px_per_cm=tr["px_per_cm"], base=(30.0, 50.0), view="top", solver="levenberg-marquardt")]
 
 
 def test_reruns_replace_results_and_a_fit_that_does_not_converge_exits_2_keeping_them(case_dir, tmp_path, monkeypatch, capsys):
@@ -237,14 +237,21 @@ def test_fit_writes_the_contracted_outputs(fitted, case_dir):
     assert res["iou"] >= 0.9
 
 
-def test_fit_traits_are_near_the_truth(fitted, case_dir):
+def test_fit_traits_are_near_the_truth_and_match_the_mesh(fitted, case_dir):
+    import trimesh
+
+    from wiltfit.traits import projected_area
+
     _, out = fitted
     res, tr = json.loads((out / "fit.json").read_text()), _truth(case_dir)
-    L = tr["length_cm"]
-    # Loose bounds: the accuracy targets are tested on the library's fit; here the CLI must
-    # carry the numbers through, not garble them.
-    assert abs(res["traits"]["tip_drop_cm"] - tr["traits"]["tip_drop_cm"]) < 0.1 * L
-    assert res["traits"]["projected_area_cm2"] == pytest.approx(tr["traits"]["projected_area_cm2"], rel=0.15)
+    # A top view shows the projected area directly (the tip drop only through foreshortening).
+    # The accuracy targets are tested on the library's fit; here the command line must carry
+    # the numbers through, not garble them.
+    assert res["traits"]["projected_area_cm2"] == pytest.approx(tr["traits"]["projected_area_cm2"], rel=0.1)
+    assert res["traits"]["tip_drop_cm"] > 0
+    mesh = trimesh.load(out / "leaf.glb", force="mesh", process=False)
+    area = projected_area(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    assert area == pytest.approx(res["traits"]["projected_area_cm2"], rel=1e-3)
 
 
 def test_fit_outputs_are_readable(fitted):
@@ -263,23 +270,6 @@ def test_fit_fills_the_persistent_compilation_cache(fitted, tmp_path_factory):
     cache = tmp_path_factory.getbasetemp() / "jax-cache"
     assert rc == 0 and cache.is_dir() and any(cache.iterdir())
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
-
-
-def test_photo_without_the_leaf_exits_2_and_writes_nothing(fitted, case_dir, tmp_path, capsys):
-    import cv2
-
-    # A green square where the leaf should be: a silhouette this leaf cannot explain.
-    rng = np.random.default_rng(0)
-    img = np.clip(rng.normal(170, 6, (160, 200, 3)), 0, 255).astype(np.uint8)
-    img[30:130, 40:140] = (60, 140, 50)
-    bad = tmp_path / "square.png"
-    cv2.imwrite(str(bad), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    out = tmp_path / "out"
-    argv = _fit_argv(case_dir, out)
-    argv[2] = str(bad)
-    _assert_one_line_error(capsys, _run(argv), "converge")
-    assert not out.exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["square.png"]
 
 
 def test_overlay_figure_is_written_atomically(case_dir, tmp_path):

@@ -185,8 +185,9 @@ def test_from_scan_maps_uvs_to_the_scan_pixels(monkeypatch, rng):
     assert m.binding.mode == "smooth"
     uv = m.mesh.visual.uv
     px = _StandInTemplate(image, 20.0).leaf_to_pixel(m.vertices[:, :2])
-    np.testing.assert_allclose(uv[:, 0] * 260, px[:, 0], atol=1e-9)
-    np.testing.assert_allclose((1 - uv[:, 1]) * 300, px[:, 1], atol=1e-9)
+    # pixel (u, v) is the centre of its texel: UV (u + 1/2) / W, 1 - (v + 1/2) / H
+    np.testing.assert_allclose(uv[:, 0] * 260, px[:, 0] + 0.5, atol=1e-9)
+    np.testing.assert_allclose((1 - uv[:, 1]) * 300, px[:, 1] + 0.5, atol=1e-9)
     tex = np.asarray(m.mesh.visual.material.image)
     np.testing.assert_array_equal(tex[..., :3], image)
     d = m.deform(np.full(m.n_joints, 0.1))

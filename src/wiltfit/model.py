@@ -243,7 +243,7 @@ class LeafModel:
         """Build a model from a flat top-view scan of a leaf, textured with the scan.
 
         The outline and venation type come from :func:`wiltfit.scan.template_from_scan`; the
-        mesh's UVs map each rest vertex to its scan pixel (``u / W``, ``1 - v / H``) and the
+        mesh's UVs map each rest vertex to its scan pixel centre (``(u + ½) / W``, ``1 - (v + ½) / H``) and the
         scan becomes the texture, so exported GLB files show the real leaf.
 
         Parameters
@@ -266,12 +266,18 @@ class LeafModel:
         model_keys = {"venation", "subdivisions", "min_edge_cm", "binding", "spacing_cm", "smooth_k", "venation_kw"}
         mkw = {k: kw.pop(k) for k in list(kw) if k in model_keys}
         tpl = template_from_scan(image, px_per_cm=px_per_cm, base=base, tip=tip, **kw)
-        mkw.setdefault("venation", tpl.venation)
+        if "venation" not in mkw:
+            mkw["venation"] = tpl.venation
+            # The template's own vein ends (e.g. primaries aimed at lobe tips the base can see)
+            # fit a real leaf better than the generator's defaults.
+            if getattr(tpl, "venation_kw", None):
+                mkw.setdefault("venation_kw", dict(tpl.venation_kw))
         m = cls.from_outline(tpl.outline, **mkw)
         img = np.asarray(tpl.image)
         H, W = img.shape[:2]
         px = np.asarray(tpl.leaf_to_pixel(m.vertices[:, :2]), dtype=float)
-        uv = np.column_stack([px[:, 0] / W, 1.0 - px[:, 1] / H])
+        # Pixel (u, v) is the centre of the texel spanning [u, u + 1) x [v, v + 1).
+        uv = np.column_stack([(px[:, 0] + 0.5) / W, 1.0 - (px[:, 1] + 0.5) / H])
         return cls(m.outline, m.skeleton, m.leaf_mesh, m.binding, uv=uv, texture=Image.fromarray(img))
 
     # ------------------------------------------------------------------ properties

@@ -157,7 +157,8 @@ def test_texture_uvs_map_vertices_onto_the_leaf_in_the_scan(scans, models):
     m = models["single_01"]
     uv = np.asarray(m.uv)
     H, W = img.shape[:2]
-    px = np.column_stack([uv[:, 0] * W, (1 - uv[:, 1]) * H])
+    # UVs address texel centres: pixel (u, v) -> ((u + 1/2) / W, 1 - (v + 1/2) / H)
+    px = np.column_stack([uv[:, 0] * W - 0.5, (1 - uv[:, 1]) * H - 0.5])
     iu = np.clip(np.round(px[:, 0]).astype(int), 0, W - 1)
     iv = np.clip(np.round(px[:, 1]).astype(int), 0, H - 1)
     # every vertex lands on the leaf or on its margin (boundary vertices sit on pixel edges)

@@ -140,6 +140,7 @@ def _make_residual(model, layout: _Layout):
     """Residual ``fn(ys, args)`` of the scaled parameters, and ``world_points(y)``."""
     pts = np.asarray(layout.points)
     fcs = np.asarray(layout.faces)
+    all_faces = np.asarray(model.mesh.faces)
     D2 = jnp.asarray(layout.D2)
     n = layout.n_joints
 
@@ -148,8 +149,7 @@ def _make_residual(model, layout: _Layout):
         R, scale = _pose_from_params(p)
         t = jax.nn.sigmoid(layout.z(coef, delta))
         verts = model.deform_vertices(t, down=gravity_in_leaf(R))
-        both = jnp.concatenate([verts[pts], jnp.mean(verts[fcs], axis=1)])
-        return scale * (both @ R.T), off
+        return scale * (verts @ R.T), off
 
     def fn(ys, args):
         # the solver works on ys = y * colscale (Jacobian columns of similar size: LM damps
@@ -160,7 +160,10 @@ def _make_residual(model, layout: _Layout):
         res = []
         for k, tg in enumerate(targets):
             px = tg.camera.project(world) + off[k]
-            res.append(silhouette_residual(px, tg, robust_px=args["robust_px"][k]) * args["view_weight"][k])
+            res.append(
+                silhouette_residual(px, tg, faces=all_faces, points=pts, centroids=fcs, robust_px=args["robust_px"][k])
+                * args["view_weight"][k]
+            )
         p, _, coef, delta = layout.split(y)
         z = layout.z(coef, delta)[1:]
         res += [

@@ -28,7 +28,7 @@ from .camera import OrthographicCamera, PinholeCamera
 __all__ = ["ViewTarget", "signed_distance", "silhouette_residual", "sample_sdf", "DEFAULTS"]
 
 #: Sizes of a :class:`ViewTarget` (fixed, so that one compiled residual serves every photo).
-DEFAULTS = dict(grid=96, n_boundary=160, n_interior=96)
+DEFAULTS = dict(grid=160, n_boundary=160, n_interior=96)
 
 
 def signed_distance(mask: Bool[np.ndarray, "H W"]) -> Float[np.ndarray, "H W"]:
@@ -131,7 +131,7 @@ class ViewTarget(eqx.Module):
         rows, cols = np.nonzero(m)
         u0, u1, v0, v1 = cols.min(), cols.max(), rows.min(), rows.max()
         span = max(u1 - u0, v1 - v0) + 1.0
-        side = 1.5 * span + 8.0
+        side = 1.1 * span + 16.0
         cu, cv_ = 0.5 * (u0 + u1), 0.5 * (v0 + v1)
         cell = side / grid
         origin = np.array([cu - 0.5 * side + 0.5 * cell, cv_ - 0.5 * side + 0.5 * cell])
@@ -188,50 +188,88 @@ def _cauchy(r, c):
     return c * jnp.sqrt(jnp.log1p((r / c) ** 2))
 
 
+def _triangle_distance(samples, tri):
+    """Signed distance-like measure of samples to a triangle (px): the largest distance beyond
+    one of its three edge lines; negative inside (exact there), an underestimate outside."""
+    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    area = (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
+    sgn = jnp.where(area >= 0, 1.0, -1.0)
+
+    def edge(p, q):
+        e = q - p
+        ln = jnp.sqrt(jnp.sum(e * e, axis=-1) + 1e-12)
+        cr = e[..., 0] * (samples[..., 1] - p[..., 1]) - e[..., 1] * (samples[..., 0] - p[..., 0])
+        return -sgn * cr / ln
+
+    return jnp.maximum(jnp.maximum(edge(a, b), edge(b, c)), edge(c, a))
+
+
 def silhouette_residual(
-    pixels: Float[Array, "n 2"],
+    pixels: Float[Array, "V 2"],
     target: ViewTarget,
     *,
+    faces=None,
+    points=None,
+    centroids=None,
     sharpness: float = 1.0,
     robust_px: Float[ArrayLike, ""] = 40.0,
     floor_px: float = 1.0,
     margin_px: float = 0.0,
 ) -> Float[Array, " r"]:
-    """Residual vector (px) between projected model points and one silhouette.
+    """Residual vector (px) between a projected mesh (or point set) and one silhouette.
 
-    The first ``n`` entries are ``softplus(sharpness (sdf(p) - margin_px)) / sharpness / sqrt(n)`` for the
-    projected model points ``p`` (zero-ish inside the silhouette, the distance outside); the
-    next ``K`` are ``sqrt(w_k) · ρ(d_k)`` where ``d_k`` is the distance from silhouette sample
-    ``k`` to its nearest model point and ``ρ`` a Cauchy function with scale ``robust_px``.
-    Its sum of squares is a mean-square distance in px². Pure JAX.
+    **model ⊂ silhouette**: ``softplus(sharpness (sdf(p) - margin_px)) / sharpness / sqrt(n)`` for the ``n``
+    model points ``p`` (the vertices ``points`` and the centroids of the faces ``centroids``);
+    ~0 inside the silhouette, the distance outside.
+
+    **silhouette ⊂ model**: ``sqrt(w_k / 2) · ρ(d_k)`` for each silhouette sample ``k``, where
+    ``d_k`` is its signed distance to the nearest projected triangle (negative when a triangle
+    covers it) — or, without ``faces``, its distance to the nearest point minus ``floor_px`` —
+    through a softplus and a Cauchy function ``ρ`` of scale ``robust_px`` (a stem or a speck of
+    segmentation noise does not drag the leaf). The nearest triangle is chosen without
+    derivatives; the derivative of a hard min is the nearest one's anyway.
+
+    The sum of squares is a mean-square distance, px². Pure JAX.
 
     Parameters
     ----------
-    pixels : (n, 2) float
-        Projected model points (mesh vertices), px.
+    pixels : (V, 2) float
+        Projected mesh vertices, px.
     target : ViewTarget
         The silhouette.
+    faces : (F, 3) int, optional
+        Triangles of the mesh (static NumPy array); the coverage uses them when given.
+    points : (m,) int, optional
+        Vertices used for the inside term (default: all).
+    centroids : (f, 3) int, optional
+        Triangles whose centroids are added to the inside term.
     sharpness : float
-        1/px; how quickly the inside penalty vanishes.
+        1/px; how quickly the penalties vanish on the right side of an edge.
     robust_px : float
         Scale of the robust loss on the coverage distances, px.
     floor_px : float
-        Coverage distances below about this count as covered (model points are a few px
-        apart), px.
+        Without ``faces``: point distances below about this count as covered, px.
     margin_px : float
-        Model points up to about this far outside the rim's pixel centres count as inside, px.
+        Points up to about this far outside count as on the edge, px.
     """
-    n = pixels.shape[0]
-    sd = sample_sdf(target, pixels)
-    # a pixel-centre point of the silhouette's rim has sd = -0.5; the edge is half a pixel out
+    pts = pixels if points is None else pixels[np.asarray(points)]
+    if centroids is not None:
+        pts = jnp.concatenate([pts, jnp.mean(pixels[np.asarray(centroids)], axis=1)])
+    n = pts.shape[0]
+    sd = sample_sdf(target, pts)
+    # pixel-centre sdf is +-0.5 px at the rim: a point up to half a pixel out is on the edge
     r_in = jax.nn.softplus(sharpness * (sd - margin_px)) / sharpness / jnp.sqrt(float(n))
-    # nearest model point of each sample, chosen without derivatives (the derivative of a hard
-    # min is that of the nearest pair anyway), so a Jacobian costs K pairs, not K x n
-    p_ng = jax.lax.stop_gradient(pixels)
-    d2 = jnp.sum((target.samples[:, None, :] - p_ng[None, :, :]) ** 2, axis=-1)
-    near = pixels[jnp.argmin(d2, axis=1)]
-    dmin = jnp.sqrt(jnp.sum((target.samples - near) ** 2, axis=-1) + 0.25)
-    # a sample within ~floor_px of a model point is covered (points are a few px apart)
-    dmin = jax.nn.softplus(sharpness * (dmin - floor_px)) / sharpness + 1e-3
-    r_cov = jnp.sqrt(0.5 * target.weights) * _cauchy(dmin, robust_px)
+    S = target.samples
+    if faces is not None:
+        tri = pixels[np.asarray(faces)]  # (F, 3, 2)
+        dist = _triangle_distance(S[:, None, :], jax.lax.stop_gradient(tri)[None])  # (K, F)
+        k = jnp.argmin(dist, axis=1)
+        d = _triangle_distance(S, tri[k])
+    else:
+        p_ng = jax.lax.stop_gradient(pts)
+        d2 = jnp.sum((S[:, None, :] - p_ng[None, :, :]) ** 2, axis=-1)
+        near = pts[jnp.argmin(d2, axis=1)]
+        d = jnp.sqrt(jnp.sum((S - near) ** 2, axis=-1) + 0.25) - floor_px
+    d = jax.nn.softplus(sharpness * d) / sharpness + 1e-3
+    r_cov = jnp.sqrt(0.5 * target.weights) * _cauchy(d, robust_px)
     return jnp.concatenate([r_in, r_cov])

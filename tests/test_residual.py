@@ -1,0 +1,80 @@
+"""The silhouette residual: signed distances, its minimum at the truth, its Jacobian."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wiltfit import WiltfitError
+from wiltfit.camera import side_camera
+from wiltfit.residual import ViewTarget, sample_sdf, signed_distance, silhouette_residual
+
+
+def disc(shape=(80, 100), centre=(50, 40), radius=20):
+    v, u = np.mgrid[: shape[0], : shape[1]]
+    return (u - centre[0]) ** 2 + (v - centre[1]) ** 2 <= radius**2
+
+
+def ring_points(centre, radius, n=60):
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    r = np.sqrt(np.linspace(0, 1, 7))[:, None] * radius
+    pts = np.stack([centre[0] + r * np.cos(a), centre[1] + r * np.sin(a)], -1).reshape(-1, 2)
+    return jnp.asarray(pts)
+
+
+def test_signed_distance_is_negative_inside_and_grows_outside():
+    m = disc()
+    sd = signed_distance(m)
+    assert np.all(sd[m] < 0) and np.all(sd[~m] > 0)
+    assert sd[40, 50] == pytest.approx(-20, abs=1.0)
+    assert sd[40, 90] == pytest.approx(20, abs=1.0)  # 40 px from the centre, 20 beyond the edge
+
+
+def test_sampled_sdf_matches_the_exact_one_inside_and_beyond_the_grid():
+    m = disc()
+    tg = ViewTarget.from_mask(m, side_camera(10.0, (30, 40)))
+    rng = np.random.default_rng(0)
+    px = rng.uniform([10, 5], [90, 75], (50, 2))
+    exact = np.hypot(px[:, 0] - 50, px[:, 1] - 40) - 20
+    np.testing.assert_allclose(np.asarray(sample_sdf(tg, jnp.asarray(px))), exact, atol=1.5)
+    far = np.asarray(sample_sdf(tg, jnp.asarray([[500.0, 40.0]])))[0]
+    assert far == pytest.approx(430, rel=0.05)
+
+
+def test_residual_is_smallest_where_the_model_matches_the_silhouette():
+    m = disc()
+    tg = ViewTarget.from_mask(m, side_camera(10.0, (30, 40)))
+    cost = lambda c, r: float(jnp.sum(silhouette_residual(ring_points(c, r), tg) ** 2))
+    best = cost((50, 40), 20)
+    for c, r in [((54, 40), 20), ((50, 44), 20), ((50, 40), 16), ((50, 40), 24)]:
+        assert cost(c, r) > best * 1.5
+
+
+def test_residual_jacobian_equals_finite_differences():
+    m = disc()
+    tg = ViewTarget.from_mask(m, side_camera(10.0, (30, 40)))
+    rng = np.random.default_rng(3)
+    # points off the grid nodes and away from ties between nearest points
+    px = ring_points((51.3, 39.2), 18.7, n=23) + rng.normal(0, 0.3, (7 * 23, 2))
+    f = lambda p: silhouette_residual(p, tg)
+    J = np.asarray(jax.jacfwd(f)(px)).reshape(-1, px.size)
+    h = 1e-6
+    cols = rng.choice(px.size, 12, replace=False)
+    flat = np.asarray(px).ravel()
+    for c in cols:
+        e = np.zeros_like(flat)
+        e[c] = h
+        fd = (np.asarray(f(jnp.asarray((flat + e).reshape(px.shape)))) - np.asarray(f(jnp.asarray((flat - e).reshape(px.shape))))) / (2 * h)
+        np.testing.assert_allclose(J[:, c], fd, rtol=1e-5, atol=1e-7)
+
+
+def test_bad_targets_raise_naming_the_problem():
+    cam = side_camera(10.0, (0, 0))
+    with pytest.raises(WiltfitError, match="mask"):
+        ViewTarget.from_mask(np.zeros((10, 10, 3), bool), cam)
+    with pytest.raises(WiltfitError, match="bool"):
+        ViewTarget.from_mask(np.zeros((10, 10), np.uint8), cam)
+    with pytest.raises(WiltfitError, match="silhouette"):
+        ViewTarget.from_mask(np.zeros((10, 10), bool), cam)
+    with pytest.raises(WiltfitError, match="camera"):
+        ViewTarget.from_mask(disc(), "side")

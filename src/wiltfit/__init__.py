@@ -9,6 +9,14 @@ from importlib.metadata import PackageNotFoundError, version as _version
 
 from ._errors import WiltfitError as WiltfitError
 from .animate import Wilt as Wilt, wilt as wilt, write_glb as write_glb
+from .camera import (
+    OrthographicCamera as OrthographicCamera,
+    PinholeCamera as PinholeCamera,
+    gravity_in_leaf as gravity_in_leaf,
+    leaf_rotation as leaf_rotation,
+    side_camera as side_camera,
+    top_camera as top_camera,
+)
 from .collision import (
     avoid_self_intersection as avoid_self_intersection,
     self_intersections as self_intersections,
@@ -17,6 +25,14 @@ from .constraints import (
     apply_constraints as apply_constraints,
     constrained_pose as constrained_pose,
     constraint_residuals as constraint_residuals,
+)
+from .fit import (
+    FitResult as FitResult,
+    View as View,
+    fit_batch as fit_batch,
+    fit_photo as fit_photo,
+    fit_series as fit_series,
+    fit_views as fit_views,
 )
 from .images import load_image as load_image
 from .kinematics import pose as pose

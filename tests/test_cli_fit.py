@@ -111,6 +111,7 @@ def test_synth_bad_arguments_exit_2(tmp_path, capsys, argv, word):
         ({"--template-tip": "9999,1"}, ["--template-tip", "outside"]),
         ({"--view": "front"}, ["--view"]),
         ({"--px-per-cm": None}, ["--px-per-cm"]),
+        ({"--solver": "newton"}, ["--solver"]),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(case_dir, tmp_path, capsys, over, words):

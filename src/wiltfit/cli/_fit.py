@@ -65,7 +65,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument(
         "--solver", default="levenberg-marquardt",
-        help="least-squares solver: levenberg-marquardt (default), dogleg, gauss-newton, bfgs",
+        choices=("levenberg-marquardt", "dogleg", "gauss-newton", "bfgs"),
+        help="optimistix solver (default levenberg-marquardt)",
     )
     p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     p.error = _one_line_error(p)

@@ -112,6 +112,7 @@ def test_synth_bad_arguments_exit_2(tmp_path, capsys, argv, word):
         ({"--view": "front"}, ["--view"]),
         ({"--px-per-cm": None}, ["--px-per-cm"]),
         ({"--solver": "newton"}, ["--solver"]),
+        ({"--length-cm": "10"}, ["--length-cm"]),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(case_dir, tmp_path, capsys, over, words):
@@ -182,6 +183,25 @@ def test_outputs_per_contract_with_the_fit_stubbed(case_dir, tmp_path, monkeypat
     assert res["t_se"][0] is None
     tr = _truth(case_dir)
     assert stub.calls == [dict(px_per_cm=tr["px_per_cm"], base=(30.0, 50.0), view="top", solver="levenberg-marquardt")]
+
+
+def test_a_preset_template_is_built_from_leaf_and_length(case_dir, tmp_path, monkeypatch):
+    import wiltfit.fit
+
+    seen = []
+    stub = _stub_fit()
+
+    def spy(photo, *, template, **kw):
+        seen.append(template)
+        return stub(photo, template=template, **kw)
+
+    monkeypatch.setattr(wiltfit.fit, "fit_photo", spy, raising=False)
+    none = {"--template": None, "--template-px-per-cm": None, "--template-base": None, "--template-tip": None}
+    argv = _fit_argv(case_dir, tmp_path / "out", **none, **{"--leaf": "watermelon", "--length-cm": "14"})
+    assert _run(argv) == 0
+    assert seen[0].length_cm == pytest.approx(14.0)
+    res = json.loads((tmp_path / "out" / "fit.json").read_text())
+    assert res["template"] == {"preset": "watermelon", "length_cm": 14.0}
 
 
 def test_reruns_replace_results_and_a_fit_that_does_not_converge_exits_2_keeping_them(case_dir, tmp_path, monkeypatch, capsys):

@@ -169,10 +169,44 @@ def _target_mask(res, photo, base, view):
     return segment_leaf(photo)  # as fit_photo does
 
 
-def run(args: argparse.Namespace) -> int:
+def write_outputs(out, res, photo, summary: dict, *, target_mask, extra: dict | None = None) -> None:
+    """Write ``fit.json``, ``overlay.png`` and ``leaf.glb`` for a fit into folder ``out``.
+
+    Everything goes into a temporary folder beside ``out`` that replaces ``out`` at the end, so
+    ``out`` is either complete or untouched. ``extra`` maps further file names to bytes.
+    """
     import json
     import shutil
     import tempfile
+    from pathlib import Path
+
+    from ..export import save_mesh
+    from ..overlay import plot_fit_overlay
+
+    out = Path(out)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.resolve().parent))
+    try:
+        (tmp / "fit.json").write_text(json.dumps(_finite(summary), indent=1, allow_nan=False) + "\n")
+        fitted = res.masks[0] if getattr(res, "masks", None) else None
+        traits = res.traits
+        title = (
+            f"IoU {res.iou:.3f}   tip drop {traits.tip_drop_cm:.2f} cm   droop {traits.droop_angle_deg:.1f}°   "
+            f"projected area {traits.projected_area_cm2:.1f} cm² ({100 * traits.projected_area_ratio:.0f}% of flat)"
+        )
+        plot_fit_overlay(photo, target_mask, fitted, mesh3d=res.mesh, path=tmp / "overlay.png", title=title)
+        save_mesh(res.mesh, tmp / "leaf.glb")
+        for name, data in (extra or {}).items():
+            (tmp / name).write_bytes(data)
+        tmp.chmod(0o755)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def run(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
@@ -249,29 +283,9 @@ def run(args: argparse.Namespace) -> int:
         }
     )
 
-    from ..export import save_mesh
-    from ..overlay import plot_fit_overlay
-
     out = Path(args.out)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.resolve().parent))
-    try:
-        (tmp / "fit.json").write_text(json.dumps(_finite(summary), indent=1, allow_nan=False) + "\n")
-        target = _target_mask(res, photo, base, args.view)
-        fitted = res.masks[0] if getattr(res, "masks", None) else None
-        traits = res.traits
-        title = (
-            f"IoU {res.iou:.3f}   tip drop {traits.tip_drop_cm:.2f} cm   droop {traits.droop_angle_deg:.1f}°   "
-            f"projected area {traits.projected_area_cm2:.1f} cm² ({100 * traits.projected_area_ratio:.0f}% of flat)"
-        )
-        plot_fit_overlay(photo, target, fitted, mesh3d=res.mesh, path=tmp / "overlay.png", title=title)
-        save_mesh(res.mesh, tmp / "leaf.glb")
-        tmp.chmod(0o755)
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    write_outputs(out, res, photo, summary, target_mask=_target_mask(res, photo, base, args.view))
+    traits = res.traits
     log.info(
         "%s: IoU %.3f, tip drop %.2f cm, droop %.1f deg, projected area %.1f cm2 (%.0f s)",
         out, res.iou, traits.tip_drop_cm, traits.droop_angle_deg, traits.projected_area_cm2, seconds,

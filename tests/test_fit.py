@@ -162,3 +162,28 @@ def test_side_and_top_views_recover_every_bone_and_resolve_the_side_view_ambigui
     print("all-bone median errors, side only:", np.round(one, 2), "side + top:", np.round(two, 2))
     assert np.median(two) <= 4.0
     assert np.mean(two) < np.mean(one)
+
+
+def test_a_time_series_follows_the_wilting_with_warm_starts():
+    from wiltfit.fit import fit_series
+
+    frames = synth.make_series(7, frames=3, view="side")
+    views = [[View.orthographic(c.mask, px_per_cm=c.px_per_cm, view="side", base=tuple(c.base_px))] for c in frames]
+    fits = fit_series(views, frames[0].model)
+    true_drop = [c.truth["traits"]["tip_drop_cm"] for c in frames]
+    fit_drop = [f.traits.tip_drop_cm for f in fits]
+    print("tip drop over time, truth:", np.round(true_drop, 2), "fit:", np.round(fit_drop, 2))
+    L = frames[0].model.length_cm
+    assert np.all(np.abs(np.subtract(fit_drop, true_drop)) <= 0.05 * L)
+    assert np.all(np.diff(fit_drop) > 0)  # the leaf droops more and more, and so does the fit
+
+
+def test_a_vmapped_batch_fits_like_one_leaf_at_a_time(side_fits):
+    from wiltfit.fit import fit_batch
+
+    some = side_fits[:3]
+    views = [[View.orthographic(c.mask, px_per_cm=c.px_per_cm, view="side", base=tuple(c.base_px))] for c, _ in some]
+    batch = fit_batch(views, some[0][0].model)
+    for (case, single), b in zip(some, batch):
+        assert b.iou == pytest.approx(single.iou, abs=0.03)
+        assert b.traits.tip_drop_cm == pytest.approx(single.traits.tip_drop_cm, abs=0.03 * case.model.length_cm)

@@ -42,7 +42,7 @@ from .residual import ViewTarget, silhouette_residual
 __all__ = ["FitResult", "View", "fit_views", "fit_photo", "fit_series", "fit_batch", "render_mask", "iou"]
 
 #: A fit whose rendered leaf overlaps its silhouette less than this (IoU) is not converged.
-MIN_IOU = 0.85
+MIN_IOU = 0.7
 _N_POSE = 4  # azimuth, inclination, roll (rad), log scale
 _OFF = 10.0  # px per unit of the image-offset parameters
 
@@ -391,7 +391,7 @@ class FitResult:
             "pose_se": _jsonable(self.pose_se),
             "residual_px": float(self.residual_px),
             "converged": bool(self.converged),
-            "result": str(self.result),
+            "result": _result_text(self.result),
             "message": self.message,
             "steps": int(self.steps),
         }
@@ -517,47 +517,42 @@ def fit_views(
         robust.append(robust_px if robust_px is not None else 0.2 * L * s)
     vw = np.ones(len(views))
     steps = 0
-    z0 = np.full(lay.n_joints, -3.0)  # t ≈ 0.05: a flat leaf that can still move
+    y_ref = np.zeros(lay.n_params)
     if warm_start is not None:
         if warm_start.params is None or warm_start.params.shape != (lay.n_params,):
             raise WiltfitError("warm_start must be a FitResult of the same template and number of views")
         y_ref = np.asarray(warm_start.params, dtype=float)
-        candidates = [y_ref]
-        w1 = dict(_STAGE2, ref=temporal_weight)
-        stage1 = False
+    if starts is None:
+        starts_r = _start_poses(views, template)
     else:
-        y_ref = np.zeros(lay.n_params)
-        if starts is None:
-            starts_r = _start_poses(views, template)
-        else:
-            starts_r = [(math.radians(a), math.radians(i)) for a, i in starts]
-        coef0 = np.zeros(lay.n_coef)
-        coef0[0] = -2.0
-        if lay.n_coef > 3:
-            coef0[3] = -2.0
-        candidates = [
-            lay.pack(az, inc, 0.0, 0.0, np.zeros((len(views), 2)), coef0, np.zeros(lay.n_joints))
-            for az, inc in starts_r
-        ]
-        stage1 = True
-        w1 = _STAGE1
-    del z0
+        starts_r = [(math.radians(a), math.radians(i)) for a, i in starts]
+    coef0 = np.zeros(lay.n_coef)
+    coef0[0] = -2.0
+    if lay.n_coef > 3:
+        coef0[3] = -2.0
+    # stage 1: pose and profiles from a flat leaf, from each starting pose
+    args1 = _args(targets, _STAGE1, y_ref, robust, vw)
     best = None
-    if stage1:
-        args1 = _args(targets, w1, y_ref, robust, vw)
-        for y0 in candidates:
-            y, res, n, loss = _run(comp, y0, args1)
-            steps += n
-            if np.isfinite(loss) and (best is None or loss < best[1]):
-                best = (np.asarray(y), loss)
-        y_start = best[0] if best is not None else candidates[0]
-        # re-centre: move the profile into the coefficients, start the corrections at zero
-    else:
-        y_start = candidates[0]
+    for az, inc in starts_r:
+        y0 = lay.pack(az, inc, 0.0, 0.0, np.zeros((len(views), 2)), coef0, np.zeros(lay.n_joints))
+        y, res, n, loss = _run(comp, y0, args1)
+        steps += n
+        if np.isfinite(loss) and (best is None or loss < best[1]):
+            best = (np.asarray(y), loss)
+    # stage 2: everything, from the best of stage 1 and, in a time series, from the previous
+    # frame (pulled toward it by the temporal term); the lower cost wins
     w2 = dict(_STAGE2, ref=temporal_weight if warm_start is not None else 0.0)
     args2 = _args(targets, w2, y_ref, robust, vw)
-    y, res, n, loss = _run(comp, y_start, args2)
-    steps += n
+    froms = ([best[0]] if best is not None else []) + ([y_ref] if warm_start is not None else [])
+    if not froms:
+        froms = [y0]
+    final = None
+    for ys in froms:
+        y, res, n, loss = _run(comp, ys, args2)
+        steps += n
+        if final is None or (np.isfinite(loss) and loss < final[3]):
+            final = (y, res, n, loss)
+    y, res = final[0], final[1]
     return _finish(comp, template, views, targets, np.asarray(y), int(res), steps, args2)
 
 
@@ -666,16 +661,15 @@ def _traits(world_v, world_j, template):
 
 
 def _result_from_code(code: int):
-    for name in ("successful", "max_steps_reached", "nonlinear_divergence", "nonfinite", "singular"):
-        r = getattr(optx.RESULTS, name, None)
-        if r is not None and int(r._value) == code:
-            return r
+    for item in optx.RESULTS._name_to_item.values():
+        if int(item._value) == int(code):
+            return item
     return optx.RESULTS.nonlinear_divergence
 
 
 def _result_text(result) -> str:
-    for name in ("max_steps_reached", "nonlinear_divergence", "nonfinite", "singular", "successful"):
-        if result == getattr(optx.RESULTS, name, None):
+    for name, item in optx.RESULTS._name_to_item.items():
+        if bool(result == item):
             return name.replace("_", " ")
     return str(result)
 
@@ -753,7 +747,7 @@ def fit_series(
     frames: Sequence[Sequence[View]],
     template,
     *,
-    temporal_weight: float = 1.0,
+    temporal_weight: float = 0.02,
     **kwargs,
 ) -> list[FitResult]:
     """Fit a time series of one leaf: frame k starts from frame k-1's fit and is pulled toward

@@ -187,3 +187,20 @@ def test_a_vmapped_batch_fits_like_one_leaf_at_a_time(side_fits):
     for (case, single), b in zip(some, batch):
         assert b.iou == pytest.approx(single.iou, abs=0.03)
         assert b.traits.tip_drop_cm == pytest.approx(single.traits.tip_drop_cm, abs=0.03 * case.model.length_cm)
+
+
+def test_a_template_made_from_the_scan_fits_the_photo():
+    from wiltfit import LeafModel
+
+    case = synth.make_case(3, view="side")
+    tpl = LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm, base=tuple(case.scan_base_px), tip=tuple(case.scan_tip_px))
+    L = case.model.length_cm
+    truth = case.truth["traits"]
+    from_mask = fit_photo(case.mask, template=tpl, px_per_cm=case.px_per_cm, base=tuple(case.base_px))
+    from_photo = fit_photo(case.photo, template=tpl, px_per_cm=case.px_per_cm, base=tuple(case.base_px))
+    print("scan template: tip drop truth", round(truth["tip_drop_cm"], 2), "fit (mask)", round(from_mask.traits.tip_drop_cm, 2),
+          "fit (photo, segmented)", round(from_photo.traits.tip_drop_cm, 2), "IoU", round(from_mask.iou, 3), round(from_photo.iou, 3))
+    assert from_mask.converged and from_photo.converged
+    assert abs(from_mask.traits.tip_drop_cm - truth["tip_drop_cm"]) <= 0.03 * L
+    assert abs(from_photo.traits.tip_drop_cm - truth["tip_drop_cm"]) <= 0.08 * L
+    assert abs(from_mask.traits.droop_angle_deg - truth["droop_angle_deg"]) <= 4.0

@@ -209,7 +209,9 @@ class _Compiled:
         self.loss = jax.jit(lambda y, a: jnp.sum(fn(y, a) ** 2))
         self.jac = jax.jit(jax.jacfwd(fn))
         self.world = jax.jit(world)
-        self.t_of = jax.jit(lambda y: jax.nn.sigmoid(self.layout.z(*self.layout.split(y)[2:])))
+        t_of = lambda y: jax.nn.sigmoid(self.layout.z(*self.layout.split(y)[2:]))  # noqa: E731
+        self.t_of = jax.jit(t_of)
+        self.t_jac = jax.jit(jax.jacfwd(t_of))
 
 
 _CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
@@ -571,10 +573,11 @@ def _finish(comp: _Compiled, template, views, targets, y, res_code, steps, args)
     R = np.asarray(leaf_rotation(math.degrees(p[0]), math.degrees(p[1]), math.degrees(p[2])))
     scale = float(np.exp(p[3]))
     down = np.asarray(gravity_in_leaf(R))
-    from .kinematics import pose as _pose
-
     leaf_v = np.asarray(template.deform_vertices(jnp.asarray(t), down=jnp.asarray(down)))
-    P, _ = _pose(np.asarray(template.rest, dtype=float), np.asarray(template.parent), jnp.asarray(t), down=jnp.asarray(down))
+    if hasattr(template, "pose"):
+        P, _ = template.pose(jnp.asarray(t), down=jnp.asarray(down))
+    else:  # the tree traced: the compiled scan path, not an eager level-by-level pose
+        P, _ = _POSE_JIT(jnp.asarray(template.rest, dtype=float), jnp.asarray(template.parent), jnp.asarray(t), jnp.asarray(down))
     world_v = scale * leaf_v @ R.T
     world_j = scale * np.asarray(P) @ R.T
     offsets = y[_N_POSE : _N_POSE + 2 * lay.n_views].reshape(-1, 2) * _OFF
@@ -596,7 +599,7 @@ def _finish(comp: _Compiled, template, views, targets, y, res_code, steps, args)
         dof = max(m_res - n_par, 1)
         s2 = float(r @ r) / dof
         cov = s2 * np.linalg.pinv(J.T @ J)
-        Jt = np.asarray(jax.jacfwd(comp.t_of)(jnp.asarray(y)))
+        Jt = np.asarray(comp.t_jac(jnp.asarray(y)))
         t_se = np.sqrt(np.clip(np.einsum("ip,pq,iq->i", Jt, cov, Jt), 0, None))
         sd = np.sqrt(np.clip(np.diag(cov), 0, None))
         pose_se = dict(
@@ -641,6 +644,15 @@ def _finish(comp: _Compiled, template, views, targets, y, res_code, steps, args)
         steps=steps, vertices=world_v, joints=world_j, mesh=mesh, traits=traits, masks=masks,
         params=y, pixels=pixels,
     )
+
+
+def _pose_traced(rest, parent, t, down):
+    from .kinematics import pose
+
+    return pose(rest, parent, t, down=down)
+
+
+_POSE_JIT = jax.jit(_pose_traced)
 
 
 def _mesh_like(mesh, vertices, trimesh):

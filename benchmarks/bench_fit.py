@@ -8,7 +8,9 @@
    write), from the same starts: its time, the ratio, and both accuracies (IoU, midvein bone
    error, tip drop).
 
-Run from the repository root: ``.venv/bin/python benchmarks/bench_fit.py [--seed N] [--no-cli]``.
+Run from the repository root:
+``.venv/bin/python benchmarks/bench_fit.py [--seed N] [--no-cli] [--scipy-nfev K]`` (K = 0 lets SciPy
+run to its own convergence).
 """
 
 from __future__ import annotations
@@ -168,7 +170,7 @@ class NumpyResidual:
         return np.concatenate([r_in, r_cov, *prior])
 
 
-def scipy_fit(model, comp, view: View, robust):
+def scipy_fit(model, comp, view: View, robust, max_nfev=60):
     lay = comp.layout
     target = ViewTarget.from_mask(view.mask, view.camera)
     coef0 = np.zeros(lay.n_coef)
@@ -180,12 +182,12 @@ def scipy_fit(model, comp, view: View, robust):
     f1 = NumpyResidual(model, comp, target, _STAGE1, robust)
     for az, inc in _start_poses([view], model):
         y0 = lay.pack(az, inc, 0.0, 0.0, np.zeros((1, 2)), coef0, np.zeros(lay.n_joints))
-        s = scipy.optimize.least_squares(f1, y0, jac="2-point", method="trf", max_nfev=60 * (lay.n_params + 1) // 4)
+        s = scipy.optimize.least_squares(f1, y0, jac="2-point", method="trf", max_nfev=max_nfev)
         nfev += s.nfev
         if best is None or s.cost < best.cost:
             best = s
     f2 = NumpyResidual(model, comp, target, _STAGE2, robust)
-    s = scipy.optimize.least_squares(f2, best.x, jac="2-point", method="trf", max_nfev=60 * (lay.n_params + 1) // 4)
+    s = scipy.optimize.least_squares(f2, best.x, jac="2-point", method="trf", max_nfev=max_nfev)
     return s.x, nfev + s.nfev, target
 
 
@@ -232,6 +234,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-cli", action="store_true")
+    ap.add_argument("--scipy-nfev", type=int, default=60, help="SciPy's max_nfev per stage and start (0: its own default)")
     a = ap.parse_args()
     case = synth.make_case(a.seed, view="side")
     m = case.model
@@ -250,7 +253,7 @@ def main():
     view = View.orthographic(case.mask, px_per_cm=case.px_per_cm, view="side", base=tuple(case.base_px))
     robust = 0.2 * m.length_cm * case.px_per_cm
     t0 = time.perf_counter()
-    y, nfev, target = scipy_fit(m, comp, view, robust)
+    y, nfev, target = scipy_fit(m, comp, view, robust, a.scipy_nfev or None)
     t_sp = time.perf_counter() - t0
     from wiltfit.fit import _args
 

@@ -94,6 +94,138 @@ NOTEBOOKS["01_model_tour"] = [
     ),
 ]
 
+NOTEBOOKS["02_fit_synthetic"] = [
+    new_markdown_cell(
+        "# 02 · Fitting synthetic photos with known truth\n\n"
+        "`wiltfit.synth` renders photo-like side views of a cucumber leaf wilted with a known per-joint "
+        "`t` and pose. We fit each photo's silhouette from a flat start — the solver never sees the "
+        "truth — and compare the fitted midvein and traits with the truth."
+    ),
+    new_code_cell(SETUP + "import jax\njax.config.update('jax_enable_x64', True)\nfrom wiltfit import synth\n"),
+    new_code_cell(
+        "cases = [synth.make_case(seed, view='side') for seed in (0, 1)]\n"
+        "template = cases[0].model  # the flat leaf (same for every case)\n"
+        "fits = [wiltfit.fit_photo(c.mask, template=template, px_per_cm=c.px_per_cm, base=c.base_px, view='side')\n"
+        "        for c in cases]\n"
+        "for c, f in zip(cases, fits):\n"
+        "    print(f'seed {c.truth[\"seed\"]}: converged {f.converged}, IoU {f.iou:.3f}, '\n"
+        "          f'tip drop {f.traits.tip_drop_cm:.2f} cm (true {c.truth[\"traits\"][\"tip_drop_cm\"]:.2f})')"
+    ),
+    new_markdown_cell("## Fitted vs true midvein\nHeight of each midvein joint along the leaf."),
+    new_code_cell(
+        "mid = template.skeleton.vein_joints(0)\n"
+        "fig, axes = plt.subplots(1, len(cases), figsize=(12, 3.2), sharey=True)\n"
+        "for ax, c, f in zip(axes, cases, fits):\n"
+        "    true = np.asarray(c.truth['joints_world'])[mid]\n"
+        "    ax.plot(true[:, 0], true[:, 2], 'k-o', ms=3, label='truth')\n"
+        "    ax.plot(f.joints[mid, 0], f.joints[mid, 2], 'r--o', ms=3, label='fit')\n"
+        "    ax.set_title(f'seed {c.truth[\"seed\"]}, IoU {f.iou:.2f}'); ax.set_xlabel('x (cm)')\n"
+        "    ax.set_aspect('equal')\n"
+        "axes[0].set_ylabel('z (cm)'); axes[0].legend()\n"
+        "plt.show()"
+    ),
+    new_code_cell(
+        "keys = ['tip_drop_cm', 'droop_angle_deg', 'projected_area_cm2']\n"
+        "fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))\n"
+        "for ax, k in zip(axes, keys):\n"
+        "    tv = [c.truth['traits'][k] for c in cases]\n"
+        "    fv = [getattr(f.traits, k) for f in fits]\n"
+        "    ax.scatter(tv, fv)\n"
+        "    lo, hi = min(tv + fv), max(tv + fv)\n"
+        "    ax.plot([lo, hi], [lo, hi], 'k:')\n"
+        "    ax.set_xlabel('true ' + k); ax.set_ylabel('fitted')\n"
+        "plt.tight_layout(); plt.show()"
+    ),
+]
+
+NOTEBOOKS["03_photo_end_to_end"] = [
+    new_markdown_cell(
+        "# 03 · A photo, end to end\n\n"
+        "From image files to traits: load the photo and the flat scan of the same leaf, segment, "
+        "build the template from the scan, fit, and look at the overlays. The shipped demo case "
+        "(`data_synthetic/demo`) stands in for your own photo; the scale (px/cm) of each image is "
+        "what you would measure with a ruler or an ArUco marker (`wiltfit.detect_aruco_scale`)."
+    ),
+    new_code_cell(SETUP + "import json\nimport jax\njax.config.update('jax_enable_x64', True)\n"
+                  "from wiltfit.overlay import plot_fit_overlay\n"),
+    new_code_cell(
+        "case = Path(wiltfit.__file__).resolve().parents[2] / 'data_synthetic' / 'demo'\n"
+        "truth = json.loads((case / 'truth.json').read_text())\n"
+        "photo = wiltfit.load_image(case / 'photo.png')\n"
+        "scan = wiltfit.load_image(case / 'scan.png')\n"
+        "mask = wiltfit.segment_leaf(photo)\n"
+        "fig, ax = plt.subplots(1, 3, figsize=(12, 3.5))\n"
+        "ax[0].imshow(photo); ax[0].set_title('photo')\n"
+        "ax[1].imshow(mask, cmap='gray'); ax[1].set_title('silhouette')\n"
+        "ax[2].imshow(scan); ax[2].set_title('flat scan (template)')\n"
+        "plt.show()"
+    ),
+    new_code_cell(
+        "template = wiltfit.LeafModel.from_scan(scan, px_per_cm=truth['scan_px_per_cm'])\n"
+        "print(template)\n"
+        "fit = wiltfit.fit_photo(photo, template=template, px_per_cm=truth['px_per_cm'], view=truth['view'])\n"
+        "print('converged', fit.converged, '| IoU', round(fit.iou, 3))\n"
+        "for k, v in fit.traits.as_dict().items():\n"
+        "    print(f'{k:22s}', v if isinstance(v, dict) else round(v, 3), '| truth', truth['traits'][k] if not isinstance(v, dict) else '')"
+    ),
+    new_code_cell(
+        "plot_fit_overlay(photo, mask, fit.masks[0], mesh3d=fit.mesh, path=OUT / 'overlay.png')\n"
+        "from IPython.display import Image\n"
+        "Image(filename=str(OUT / 'overlay.png'))"
+    ),
+    new_markdown_cell(
+        "## Real photos\nSegmentation on a real phenotyping-cabinet side view: the plant is kept, "
+        "the pot, carrier and cabinet frame are left out."
+    ),
+    new_code_cell(
+        "photos = Path(wiltfit.__file__).resolve().parents[2] / 'tests' / 'data' / 'photos'\n"
+        "real = sorted(photos.glob('*side_view*'))[:1]\n"
+        "for p in real:\n"
+        "    img = wiltfit.load_image(p)\n"
+        "    m = wiltfit.segment_leaf(img)\n"
+        "    fig, ax = plt.subplots(1, 2, figsize=(10, 4))\n"
+        "    ax[0].imshow(img); ax[0].set_title(p.name)\n"
+        "    ax[1].imshow(m, cmap='gray'); ax[1].set_title('plant mask')\n"
+        "    plt.show()"
+    ),
+]
+
+NOTEBOOKS["04_time_series"] = [
+    new_markdown_cell(
+        "# 04 · A wilting leaf over time\n\n"
+        "A time series of one leaf, photographed from the side as it wilts. Each frame is fitted "
+        "starting from the previous frame's fit (warm start) with a pull toward it (temporal "
+        "smoothness); the traits are then plotted against time."
+    ),
+    new_code_cell(SETUP + "import jax\njax.config.update('jax_enable_x64', True)\nfrom wiltfit import synth\n"),
+    new_code_cell(
+        "frames = synth.make_series(3, frames=3, view='side')\n"
+        "template = frames[0].model\n"
+        "views = [[wiltfit.View.orthographic(c.mask, px_per_cm=c.px_per_cm, view='side', base=c.base_px)]\n"
+        "         for c in frames]\n"
+        "fits = wiltfit.fit_series(views, template)\n"
+        "print([round(f.iou, 3) for f in fits])"
+    ),
+    new_code_cell(
+        "hours = np.arange(len(frames)) * 2.0  # one photo every two hours\n"
+        "fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))\n"
+        "for ax, k, unit in zip(axes, ['tip_drop_cm', 'droop_angle_deg', 'projected_area_ratio'], ['cm', 'deg', '']):\n"
+        "    ax.plot(hours, [c.truth['traits'][k] for c in frames], 'k-o', label='truth')\n"
+        "    ax.plot(hours, [getattr(f.traits, k) for f in fits], 'r--s', label='fit')\n"
+        "    ax.set_xlabel('time (h)'); ax.set_ylabel(f'{k} {unit}')\n"
+        "axes[0].legend(); plt.tight_layout(); plt.show()"
+    ),
+    new_code_cell(
+        "import csv\n"
+        "with open(OUT / 'traits.csv', 'w', newline='') as fh:\n"
+        "    w = csv.writer(fh)\n"
+        "    w.writerow(['time_h', 'tip_drop_cm', 'droop_angle_deg', 'projected_area_cm2', 'iou'])\n"
+        "    for h, f in zip(hours, fits):\n"
+        "        w.writerow([h, f.traits.tip_drop_cm, f.traits.droop_angle_deg, f.traits.projected_area_cm2, f.iou])\n"
+        "print((OUT / 'traits.csv').read_text())"
+    ),
+]
+
 NOTEBOOKS["05_plant_animation"] = [
     new_markdown_cell(
         "# 05 · Animating a wilting plant\n\n"

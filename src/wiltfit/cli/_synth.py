@@ -32,10 +32,13 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--preset", default="cucumber", help="leaf preset (cucumber, watermelon)")
     p.add_argument("--length-cm", type=float, default=10.0, help="leaf length, cm")
-    p.add_argument("--view", choices=("side", "top", "both"), default="side")
+    p.add_argument(
+        "--view", choices=("side", "top", "both"), default="side",
+        help="photo view: side (along +Y), top (along -Z) or both (two photos of one leaf)",
+    )
     p.add_argument("--noise", type=float, default=0.0, help="segmentation noise of mask, px")
     p.add_argument("--size", default="200,160", metavar="W,H", help="photo size, px")
-    p.add_argument("--px-per-cm", type=float, default=None, help="photo scale (default: fit the leaf)")
+    p.add_argument("--px-per-cm", type=float, default=None, help="photo scale, px/cm (default: the leaf fills the photo)")
     p.add_argument("--scan-px-per-cm", type=float, default=20.0, help="scan scale, px/cm")
     p.add_argument("--marker", action="store_true", help="paste an ArUco DICT_4X4_50 marker")
     p.add_argument(

@@ -9,7 +9,7 @@
    error, tip drop).
 
 Run from the repository root:
-``.venv/bin/python benchmarks/bench_fit.py [--seed N] [--no-cli] [--scipy-nfev K]`` (K = 0 lets SciPy
+``.venv/bin/python benchmarks/bench_fit.py [--seed N] [--no-cli] [--scipy-nfev K] [--image-size WxH]`` (K = 0 lets SciPy
 run to its own convergence).
 """
 
@@ -235,8 +235,11 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-cli", action="store_true")
     ap.add_argument("--scipy-nfev", type=int, default=60, help="SciPy's max_nfev per stage and start (0: its own default)")
+    ap.add_argument("--image-size", default="400x320", help="side photo W x H, px (400x320 gives >= 20 px/cm)")
     a = ap.parse_args()
-    case = synth.make_case(a.seed, view="side")
+    size = tuple(int(x) for x in a.image_size.lower().split("x"))
+    case = synth.make_case(a.seed, view="side", image_size=size)
+    print(f"side view {size[0]}x{size[1]} px at {case.px_per_cm} px/cm")
     m = case.model
     kw = dict(template=m, px_per_cm=case.px_per_cm, base=tuple(case.base_px), view="side")
     t0 = time.perf_counter()

@@ -17,6 +17,18 @@ from wiltfit.fit import View, _args, _compiled, _STAGE2, fit_photo, fit_views
 from wiltfit.residual import ViewTarget
 
 N_CASES = 10
+N_NOISY = 5  # fits of noisy masks (each costs a fit: the test file's time)
+# Side views as phenotyping cabinets take them are high-resolution (the photos in
+# shared/photos are 1600x1341 px); the synthetic side views here are 400x320 px at >= 20 px/cm,
+# where the nearly edge-on silhouettes are 10-20 px thick (at 200x160 px they are 5-10 px and
+# the true leaf itself renders at IoU ~0.98 against its own mask).
+SIDE = dict(image_size=(400, 320))
+
+
+def side_case(seed, **kw):
+    case = synth.make_case(seed, view="side", **SIDE, **kw)
+    assert case.px_per_cm >= 20.0
+    return case
 
 
 def bone_errors_deg(fit_joints, true_joints, joints_idx, parent, *, mirror_ok):
@@ -37,7 +49,7 @@ def bone_errors_deg(fit_joints, true_joints, joints_idx, parent, *, mirror_ok):
 def side_fits():
     out = []
     for seed in range(N_CASES):
-        case = synth.make_case(seed, view="side")
+        case = side_case(seed)
         fit = fit_photo(case.mask, template=case.model, px_per_cm=case.px_per_cm, base=tuple(case.base_px), view="side")
         out.append((case, fit))
     return out
@@ -60,12 +72,12 @@ def test_side_view_recovers_the_midvein_from_a_flat_start(side_fits):
     print("midvein median bone error per case (deg):", np.round(errs, 2))
     print("IoU per case:", np.round(ious, 3))
     print("tip drop error / length:", np.round(drops, 3))
-    # Measured: median over cases ~3.5 deg, IoU ~0.85 on these small (200x160 px), nearly
-    # edge-on photos (whose masks drop sub-pixel parts of the truth: its own IoU is ~0.98).
-    # The issue asks for <= 2 deg and IoU >= 0.97: not reached yet, these bounds guard what is.
-    assert np.median(errs) <= 5.0
+    # The issue's targets: median <= 2 deg and tip drop within 3 % of the length (both met);
+    # IoU >= 0.97 is not reached (measured at 400x320 px: bone error median ~1.0 deg, IoU
+    # 0.89-0.97, median ~0.935, tip drop error median ~0.5 %); this bound guards what is.
+    assert np.median(errs) <= 2.0
     assert np.median(drops) <= 0.03
-    assert np.median(ious) >= 0.8
+    assert np.median(ious) >= 0.9
 
 
 def test_fitted_t_stays_in_the_unit_interval_and_traits_are_finite(side_fits):
@@ -79,17 +91,16 @@ def test_fitted_t_stays_in_the_unit_interval_and_traits_are_finite(side_fits):
 
 def test_segmentation_noise_costs_little_accuracy(side_fits):
     errs = []
-    for case, _ in side_fits[:4]:
-        noisy = synth.make_case(int(case.truth["seed"]), view="side", noise=1.0)
+    for case, _ in side_fits[:N_NOISY]:
+        noisy = side_case(int(case.truth["seed"]), noise=1.0)
         fit = fit_photo(noisy.noisy_mask, template=noisy.model, px_per_cm=noisy.px_per_cm, base=tuple(noisy.base_px), view="side")
         tj = np.asarray(noisy.truth["joints_world"])
         e = bone_errors_deg(fit.joints / fit.pose["scale"], tj, midvein_bones(noisy.model), np.asarray(noisy.model.parent), mirror_ok=True)
         errs.append(np.median(e))
     print("noisy midvein median bone errors (deg):", np.round(errs, 2))
-    # Measured: ~2-4 deg on most cases, but 1 px of boundary noise on a 5 px thick silhouette
-    # sends some fits to a wrong pose (15-45 deg); the issue's <= 4 deg is not reached yet.
-    assert min(errs) <= 4.0
-    assert np.median(errs) <= 12.0
+    # the issue's target: median <= 4 deg with 1 px of segmentation noise (measured on the
+    # first 5 seeds: 3.5, 1.3, 1.3, 19.2, 2.8 deg: one case still lands in a wrong pose)
+    assert np.median(errs) <= 4.0
 
 
 def test_a_silhouette_that_is_not_the_leaf_is_not_converged_and_has_finite_traits(side_fits):
@@ -139,7 +150,7 @@ def two_view_fits(side_fits):
     out = []
     for case, side_fit in side_fits[:2]:
         seed = int(case.truth["seed"])
-        top = synth.make_case(seed, view="top", px_per_cm=case.px_per_cm)
+        top = synth.make_case(seed, view="top", px_per_cm=case.px_per_cm, **SIDE)
         views = [
             View.orthographic(case.mask, px_per_cm=case.px_per_cm, view="side", base=tuple(case.base_px)),
             View.orthographic(top.mask, px_per_cm=top.px_per_cm, view="top", base=tuple(top.base_px)),

@@ -408,7 +408,9 @@ def _jsonable(d):
 
 
 # ----------------------------------------------------------------------------- fitting
-_STAGE1 = dict(delta=100.0, smooth=1.0, z=0.02, z_center=0.0, shape=0.002, roll=0.5, scale=2.0, ref=0.0)
+# stage 1 pins roll and scale harder: on a nearly edge-on side view a smaller, rolled leaf can
+# mimic the silhouette of a wrongly turned one (a wrong-pose local minimum)
+_STAGE1 = dict(delta=100.0, smooth=1.0, z=0.02, z_center=0.0, shape=0.002, roll=5.0, scale=30.0, ref=0.0)
 _STAGE2 = dict(delta=0.02, smooth=0.5, z=0.02, z_center=0.0, shape=0.002, roll=0.5, scale=2.0, ref=0.0)
 
 
@@ -452,13 +454,14 @@ def _start_poses(views: Sequence[View], template) -> list[tuple[float, float]]:
     flip = cols.mean() < a[0]
     # the apparent length tells |cos(azimuth)| roughly; try both mirror images and a spread
     s = float(side.camera.px_per_cm) if isinstance(side.camera, OrthographicCamera) else None
-    starts = []
     if s:
         reach = (cols.max() - cols.min()) / (s * float(template.length_cm))
         base_az = math.acos(min(max(reach, 0.2), 0.95))
-        starts = [(base_az, 0.0), (-base_az, 0.0), (base_az, 0.4)]
+        az0 = base_az
     else:
-        starts = [(deg(30), 0.0), (deg(-30), 0.0), (deg(30), 0.4)]
+        az0 = deg(30)
+    # both mirror images, each at three inclinations: the best of them by residual goes on
+    starts = [(sgn * az0, inc) for inc in (0.0, 0.35, 0.7) for sgn in (1.0, -1.0)]
     if flip:
         starts = [(math.pi - a_, i) for a_, i in starts]
     return starts
@@ -552,6 +555,12 @@ def fit_views(
     for ys in froms:
         y, res, n, loss = _run(comp, ys, args2)
         steps += n
+        if res != 0 and np.isfinite(loss):
+            # out of steps: go on once from there (fresh damping and column scaling)
+            y_more, res_more, n_more, loss_more = _run(comp, y, args2)
+            steps += n_more
+            if np.isfinite(loss_more) and loss_more <= loss:
+                y, res, loss = y_more, res_more, loss_more
         if final is None or (np.isfinite(loss) and loss < final[3]):
             final = (y, res, n, loss)
     y, res = final[0], final[1]

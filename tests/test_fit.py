@@ -99,7 +99,8 @@ def test_segmentation_noise_costs_little_accuracy(side_fits):
         errs.append(np.median(e))
     print("noisy midvein median bone errors (deg):", np.round(errs, 2))
     # the target: median <= 4 deg with 1 px of segmentation noise (measured on the
-    # first 5 seeds: 3.5, 1.3, 1.3, 19.2, 2.8 deg: one case still lands in a wrong pose)
+    # first 5 seeds: 3.5, 1.3, 1.3, 19.2, 2.8 deg; seeds 5-9, not run here to save time: 15.5,
+    # 13.2, 1.1, 1.3, 12.5 deg, so over 10 seeds the median is ~3.2 deg with 4 wrong poses)
     assert np.median(errs) <= 4.0
 
 

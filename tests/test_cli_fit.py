@@ -339,3 +339,41 @@ def test_overlay_bad_input_raises_naming_it(case_dir, tmp_path, which, word):
     args["photo" if which == "photo" else {"mask": "target_mask", "outline": "fitted_outline_px", "path": "path"}[which]] = bad[which]
     with pytest.raises(WiltfitError, match=word):
         plot_fit_overlay(**args)
+
+
+def test_several_photos_give_one_folder_each_and_a_traits_csv(case_dir, tmp_path, monkeypatch):
+    import csv
+    import shutil
+
+    import wiltfit.fit
+
+    stub = _stub_fit()
+    calls = {"n": 0}
+
+    def fit_photo(photo, **kw):  # the second photo does not converge
+        calls["n"] += 1
+        res = stub(photo, **kw)
+        if calls["n"] == 2:
+            res.converged, res.message = False, "IoU 0.31 < 0.7"
+        return res
+
+    monkeypatch.setattr(wiltfit.fit, "fit_photo", fit_photo, raising=False)
+    photos = []
+    for name in ("plant_a", "plant_b", "plant_c"):
+        p = tmp_path / f"{name}.png"
+        shutil.copy(case_dir / "photo.png", p)
+        photos.append(str(p))
+    out = tmp_path / "out"
+    argv = _fit_argv(case_dir, out)
+    i = argv.index(str(case_dir / "photo.png"))
+    argv[i:i + 1] = photos
+    assert _run(argv) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["plant_a", "plant_c", "traits.csv"]
+    assert sorted(p.name for p in (out / "plant_a").iterdir()) == ["fit.json", "leaf.glb", "overlay.png"]
+    with open(out / "traits.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["photo"] for r in rows] == photos
+    assert [r["converged"] for r in rows] == ["True", "False", "True"]
+    assert rows[1]["tip_drop_cm"] == "" and "IoU" in rows[1]["message"]
+    assert float(rows[0]["tip_drop_cm"]) == pytest.approx(json.loads((out / "plant_a" / "fit.json").read_text())["traits"]["tip_drop_cm"], abs=1e-3)
+    assert {"tip_drop_cm", "droop_angle_deg", "projected_area_cm2"} <= set(rows[0])

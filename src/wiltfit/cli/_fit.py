@@ -51,7 +51,13 @@ def register(subparsers) -> None:
             "+Z); a top view and a scan look along -Z (image right +X, image up +Y)."
         ),
     )
-    p.add_argument("photo", metavar="PHOTO", help="photo of the wilted leaf (RGB image file)")
+    p.add_argument(
+        "photo", metavar="PHOTO", nargs="+",
+        help=(
+            "photo of the wilted leaf (RGB image file); with several photos (same camera, same leaf "
+            "template) DIR gets one folder per photo and traits.csv, one row per photo"
+        ),
+    )
     tpl = p.add_argument_group("template (a scan, or a preset with a length)")
     tpl.add_argument("--template", metavar="SCAN", help="flat top-view image of the leaf")
     tpl.add_argument("--template-px-per-cm", type=float, metavar="F", help="scale of SCAN, px/cm")
@@ -119,7 +125,7 @@ def _enable_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def _check_out(out) -> None:
+def _check_out(out, allowed=OUTPUTS) -> None:
     from pathlib import Path
 
     from .._errors import WiltfitError
@@ -128,7 +134,7 @@ def _check_out(out) -> None:
     if d.exists():
         if not d.is_dir():
             raise WiltfitError(f"--out {d} exists and is not a folder")
-        other = sorted(p.name for p in d.iterdir() if p.name not in OUTPUTS)
+        other = sorted(p.name for p in d.iterdir() if p.name not in allowed)
         if other:
             raise WiltfitError(
                 f"--out {d} holds other files ({', '.join(other[:3])}); choose an empty or new folder"
@@ -227,14 +233,18 @@ def run(args: argparse.Namespace) -> int:
             raise WiltfitError("--template-px-per-cm/--template-base/--template-tip go with --template, not --leaf")
     px = _positive(args.px_per_cm, "--px-per-cm")
     base = _pixel(args.base, "--base")
-    _check_out(args.out)
+    paths = [Path(p) for p in args.photo]
+    names = _batch_names(paths) if len(paths) > 1 else None
+    _check_out(args.out, OUTPUTS if names is None else {*names, "traits.csv"})
 
     from ..images import load_image
 
-    photo = load_image(args.photo)
-    H, W = photo.shape[:2]
-    if base is not None and not (0 <= base[0] < W and 0 <= base[1] < H):
-        raise WiltfitError(f"--base {args.base} lies outside the photo ({W}x{H} px)")
+    photos = [load_image(p) for p in paths]
+    for pth, im in zip(paths, photos):
+        H, W = im.shape[:2]
+        if base is not None and not (0 <= base[0] < W and 0 <= base[1] < H):
+            raise WiltfitError(f"--base {args.base} lies outside {pth} ({W}x{H} px)")
+    photo = photos[0]
     if args.template is not None:
         scan = load_image(args.template)
         for nm, p in (("--template-base", tbase), ("--template-tip", ttip)):
@@ -259,6 +269,9 @@ def run(args: argparse.Namespace) -> int:
         template = LeafModel.from_preset(args.leaf, length_cm=length)
         template_desc = {"preset": args.leaf, "length_cm": length}
 
+    if names is not None:
+        return _run_batch(args, paths, names, photos, template, template_desc, px, base)
+
     t0 = time.perf_counter()
     res = fit_photo(photo, template=template, px_per_cm=px, base=base, view=args.view, solver=args.solver)
     seconds = time.perf_counter() - t0
@@ -272,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
 
     summary.update(
         {
-            "photo": str(args.photo),
+            "photo": str(paths[0]),
             "view": args.view,
             "px_per_cm": px,
             "base_px_given": list(base) if base is not None else None,
@@ -290,4 +303,87 @@ def run(args: argparse.Namespace) -> int:
         "%s: IoU %.3f, tip drop %.2f cm, droop %.1f deg, projected area %.1f cm2 (%.0f s)",
         out, res.iou, traits.tip_drop_cm, traits.droop_angle_deg, traits.projected_area_cm2, seconds,
     )
+    return 0
+
+
+#: Columns of traits.csv (units in the names).
+CSV_COLUMNS = (
+    "photo", "converged", "iou", "tip_drop_cm", "droop_angle_deg", "projected_area_cm2",
+    "projected_area_ratio", "fit_seconds", "message",
+)
+
+
+def _batch_names(paths) -> list[str]:
+    """One output folder name per photo: its stem, made unique with a counter."""
+    import re
+
+    names, seen = [], {}
+    for p in paths:
+        stem = re.sub(r"[^A-Za-z0-9._-]+", "_", p.stem) or "photo"
+        k = seen.get(stem, 0)
+        seen[stem] = k + 1
+        names.append(stem if k == 0 else f"{stem}_{k + 1}")
+    return names
+
+
+def _run_batch(args, paths, names, photos, template, template_desc, px, base) -> int:
+    """Fit several photos with one template; DIR/<photo>/ per fit and DIR/traits.csv."""
+    import csv
+    import io
+    import shutil
+    import tempfile
+    import time
+    from pathlib import Path
+
+    from tqdm.auto import tqdm
+
+    from .. import __version__
+    from .._errors import WiltfitError
+    from ..fit import fit_photo
+
+    out = Path(args.out)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.resolve().parent))
+    rows = []
+    try:
+        bar = tqdm(list(zip(paths, names, photos)), desc="wiltfit fit", unit="photo",
+                   disable=bool(getattr(args, "quiet", False)))
+        for path, name, photo in bar:
+            t0 = time.perf_counter()
+            res = fit_photo(photo, template=template, px_per_cm=px, base=base, view=args.view, solver=args.solver)
+            seconds = time.perf_counter() - t0
+            ok = bool(res.converged and res.traits is not None)
+            row = {"photo": str(path), "converged": ok, "iou": f"{res.iou:.4f}", "fit_seconds": f"{seconds:.2f}",
+                   "message": "" if ok else (res.message or str(res.result))}
+            if ok:
+                tr = res.traits
+                row.update(tip_drop_cm=f"{tr.tip_drop_cm:.4f}", droop_angle_deg=f"{tr.droop_angle_deg:.3f}",
+                           projected_area_cm2=f"{tr.projected_area_cm2:.4f}",
+                           projected_area_ratio=f"{tr.projected_area_ratio:.4f}")
+                summary = res.as_dict()
+                summary.update({"photo": str(path), "view": args.view, "px_per_cm": px,
+                                "base_px_given": list(base) if base is not None else None,
+                                "template": template_desc, "fit_seconds": seconds,
+                                "wiltfit_version": __version__,
+                                "units": "cm, degrees; world +Z up, leaf base at the origin"})
+                write_outputs(tmp / name, res, photo, summary,
+                              target_mask=_target_mask(res, photo, base, args.view))
+            else:
+                log.warning("%s: not fitted (%s)", path, row["message"])
+            rows.append(row)
+        if not any(r["converged"] for r in rows):
+            raise WiltfitError(f"none of the {len(rows)} photos could be fitted; nothing written")
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, restval="")
+        w.writeheader()
+        w.writerows(rows)
+        (tmp / "traits.csv").write_text(buf.getvalue())
+        tmp.chmod(0o755)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    n_ok = sum(r["converged"] for r in rows)
+    log.info("%s: %d of %d photos fitted; traits in %s", out, n_ok, len(rows), out / "traits.csv")
     return 0

@@ -74,22 +74,6 @@ def _load_case(case: Path | None):
     return c.photo, c.scan, dict(c.truth), "rendered (seed 5)"
 
 
-def _check_out(out: Path) -> None:
-    from .._errors import WiltfitError
-    from ._fit import OUTPUTS
-
-    if out.exists():
-        if not out.is_dir():
-            raise WiltfitError(f"--out {out} exists and is not a folder")
-        other = sorted(p.name for p in out.iterdir() if p.name not in OUTPUTS)
-        if other:
-            raise WiltfitError(
-                f"--out {out} holds other files ({', '.join(other[:3])}); choose an empty or new folder"
-            )
-    if not out.resolve().parent.is_dir():
-        raise WiltfitError(f"the folder above --out does not exist: {out.resolve().parent}")
-
-
 def _table(rows: list[tuple[str, str, str]]) -> str:
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     lines = [f"  {a:<{w[0]}}  {b:>{w[1]}}  {c:>{w[2]}}" for a, b, c in rows]
@@ -103,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from .._errors import WiltfitError
+
+    from ._fit import _check_out
 
     out = Path(args.out)
     _check_out(out)

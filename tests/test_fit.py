@@ -17,7 +17,7 @@ from wiltfit.fit import View, _args, _compiled, _STAGE2, fit_photo, fit_views
 from wiltfit.residual import ViewTarget
 
 N_CASES = 10
-N_NOISY = 5  # fits of noisy masks (each costs a fit: the test file's time)
+N_NOISY = 10  # fits of noisy masks (~0.7 s each once compiled)
 # Side views as phenotyping cabinets take them are high-resolution (the photos in
 # shared/photos are 1600x1341 px); the synthetic side views here are 400x320 px at >= 20 px/cm,
 # where the nearly edge-on silhouettes are 10-20 px thick (at 200x160 px they are 5-10 px and
@@ -73,11 +73,11 @@ def test_side_view_recovers_the_midvein_from_a_flat_start(side_fits):
     print("IoU per case:", np.round(ious, 3))
     print("tip drop error / length:", np.round(drops, 3))
     # The targets: median <= 2 deg and tip drop within 3 % of the length (both met);
-    # IoU >= 0.97 is not reached (measured at 400x320 px: bone error median ~1.0 deg, IoU
-    # 0.89-0.97, median ~0.935, tip drop error median ~0.5 %); this bound guards what is.
+    # IoU >= 0.97 is not reached (measured at 400x320 px: bone error median 0.88 deg, IoU
+    # 0.88-0.99, median 0.956, tip drop error median 0.3 %); this bound guards what is.
     assert np.median(errs) <= 2.0
     assert np.median(drops) <= 0.03
-    assert np.median(ious) >= 0.9
+    assert np.median(ious) >= 0.94
 
 
 def test_fitted_t_stays_in_the_unit_interval_and_traits_are_finite(side_fits):
@@ -98,9 +98,10 @@ def test_segmentation_noise_costs_little_accuracy(side_fits):
         e = bone_errors_deg(fit.joints / fit.pose["scale"], tj, midvein_bones(noisy.model), np.asarray(noisy.model.parent), mirror_ok=True)
         errs.append(np.median(e))
     print("noisy midvein median bone errors (deg):", np.round(errs, 2))
-    # the target: median <= 4 deg with 1 px of segmentation noise (measured on the
-    # first 5 seeds: 3.5, 1.3, 1.3, 19.2, 2.8 deg; seeds 5-9, not run here to save time: 15.5,
-    # 13.2, 1.1, 1.3, 12.5 deg, so over 10 seeds the median is ~3.2 deg with 4 wrong poses)
+    # the target: median <= 4 deg with 1 px of segmentation noise. Measured: 3.5, 1.9,
+    # 1.5, 19.4, 1.6, 16.0, 14.0, 1.2, 1.1, 12.5 deg (median 2.7). The four wrong ones are
+    # masks whose noise cut off the 1-2 px thin drooping tip: the fit curls the tip into
+    # what is left (their IoU 0.49-0.78 says so).
     assert np.median(errs) <= 4.0
 
 

@@ -31,6 +31,7 @@ from typing import Any, Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float
@@ -161,7 +162,10 @@ def _make_residual(model, layout: _Layout):
         for k, tg in enumerate(targets):
             px = tg.camera.project(world) + off[k]
             res.append(
-                silhouette_residual(px, tg, faces=all_faces, points=pts, centroids=fcs, robust_px=args["robust_px"][k])
+                silhouette_residual(
+                    px, tg, faces=all_faces, points=pts, centroids=fcs, robust_px=args["robust_px"][k],
+                    sharpness=args["sharpness"],
+                )
                 * args["view_weight"][k]
             )
         p, _, coef, delta = layout.split(y)
@@ -180,7 +184,11 @@ def _make_residual(model, layout: _Layout):
 
 
 _SOLVERS = {
-    "levenberg-marquardt": lambda rtol, atol: optx.LevenbergMarquardt(rtol=rtol, atol=atol),
+    # The damped normal equations (n_params x n_params, SPD for any damping > 0) by Cholesky:
+    # half the time per step of a QR of the tall damped Jacobian, same iterates here.
+    "levenberg-marquardt": lambda rtol, atol: optx.LevenbergMarquardt(
+        rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky())
+    ),
     "dogleg": lambda rtol, atol: optx.Dogleg(rtol=rtol, atol=atol),
     "gauss-newton": lambda rtol, atol: optx.GaussNewton(rtol=rtol, atol=atol),
     "bfgs": lambda rtol, atol: optx.BFGS(rtol=rtol, atol=atol),
@@ -412,11 +420,17 @@ def _jsonable(d):
 # mimic the silhouette of a wrongly turned one (a wrong-pose local minimum)
 _STAGE1 = dict(delta=100.0, smooth=1.0, z=0.02, z_center=0.0, shape=0.002, roll=5.0, scale=30.0, ref=0.0)
 _STAGE2 = dict(delta=0.02, smooth=0.5, z=0.02, z_center=0.0, shape=0.002, roll=0.5, scale=2.0, ref=0.0)
+# stage 3 sharpens the residual's softplus (1/px; stages 1 and 2 use 1) so that points on the
+# right side of an edge cost ~nothing, and weakens the shape priors (x this factor): from the
+# true state, this residual's minimum keeps the rendered leaf at IoU 0.97-0.99 with its mask
+_REFINE_SHARPNESS = 4.0
+_REFINE_PRIOR = 0.01
 
 
-def _args(targets, weights, y_ref, robust, view_weight, colscale=None):
+def _args(targets, weights, y_ref, robust, view_weight, colscale=None, sharpness=1.0):
     y_ref = np.asarray(y_ref, dtype=float)
     return dict(
+        sharpness=jnp.asarray(sharpness, dtype=float),
         colscale=jnp.ones_like(jnp.asarray(y_ref)) if colscale is None else jnp.asarray(colscale),
         targets=tuple(targets),
         weights={k: jnp.asarray(v, dtype=float) for k, v in weights.items()},
@@ -436,6 +450,18 @@ def _run(comp: "_Compiled", y0, args):
     scaled = dict(args, colscale=jnp.asarray(col))
     ys, res, n, loss = comp.solve(y0 * col, scaled)
     return np.asarray(ys) / col, int(res), int(n), float(loss)
+
+
+def _run_on(comp: "_Compiled", y0, args):
+    """:func:`_run`, and when it runs out of steps once more from there (fresh damping and
+    column scaling); the lower cost wins. Steps are summed."""
+    y, res, n, loss = _run(comp, y0, args)
+    if res != 0 and np.isfinite(loss):
+        y_more, res_more, n_more, loss_more = _run(comp, y, args)
+        n += n_more
+        if np.isfinite(loss_more) and loss_more <= loss:
+            y, res, loss = y_more, res_more, loss_more
+    return y, res, n, loss
 
 
 def _start_poses(views: Sequence[View], template) -> list[tuple[float, float]]:
@@ -460,8 +486,9 @@ def _start_poses(views: Sequence[View], template) -> list[tuple[float, float]]:
         az0 = base_az
     else:
         az0 = deg(30)
-    # both mirror images, each at three inclinations: the best of them by residual goes on
-    starts = [(sgn * az0, inc) for inc in (0.0, 0.35, 0.7) for sgn in (1.0, -1.0)]
+    # three inclinations; the mirror image in Y (-azimuth, -roll), which a side view cannot tell
+    # apart, is weighed after the first stage (:func:`_mirror`)
+    starts = [(az0, inc) for inc in (0.0, 0.35, 0.7)]
     if flip:
         starts = [(math.pi - a_, i) for a_, i in starts]
     return starts
@@ -544,6 +571,8 @@ def fit_views(
         steps += n
         if np.isfinite(loss) and (best is None or loss < best[1]):
             best = (np.asarray(y), loss)
+    if best is not None and all(v.view == "side" for v in views):
+        best = _mirror(comp, best, args1)
     # stage 2: everything, from the best of stage 1 and, in a time series, from the previous
     # frame (pulled toward it by the temporal term); the lower cost wins
     w2 = dict(_STAGE2, ref=temporal_weight if warm_start is not None else 0.0)
@@ -553,18 +582,33 @@ def fit_views(
         froms = [y0]
     final = None
     for ys in froms:
-        y, res, n, loss = _run(comp, ys, args2)
+        y, res, n, loss = _run_on(comp, ys, args2)
         steps += n
-        if res != 0 and np.isfinite(loss):
-            # out of steps: go on once from there (fresh damping and column scaling)
-            y_more, res_more, n_more, loss_more = _run(comp, y, args2)
-            steps += n_more
-            if np.isfinite(loss_more) and loss_more <= loss:
-                y, res, loss = y_more, res_more, loss_more
         if final is None or (np.isfinite(loss) and loss < final[3]):
             final = (y, res, n, loss)
     y, res = final[0], final[1]
+    # stage 3: a sharper residual (closer to the silhouette's edge) and weaker priors, from there
+    args3 = _args(targets, dict(w2, **_refine_priors(w2)), y_ref, robust, vw, sharpness=_REFINE_SHARPNESS)
+    y3, res3, n3, loss3 = _run_on(comp, y, args3)
+    steps += n3
+    if np.isfinite(loss3):
+        y, res, args2 = y3, res3, args3
     return _finish(comp, template, views, targets, np.asarray(y), int(res), steps, args2)
+
+
+def _refine_priors(w: dict) -> dict:
+    return {k: _REFINE_PRIOR * w[k] for k in ("delta", "smooth", "z", "shape")}
+
+
+def _mirror(comp: "_Compiled", best, args):
+    """The better of a stage-1 result and its mirror image in Y (side views only): -azimuth,
+    -roll. For a symmetric leaf both explain a side view equally; for an asymmetric one (a
+    scan), one of them fits better. One residual evaluation, no solve."""
+    y = np.array(best[0], dtype=float)
+    ym = y.copy()
+    ym[0], ym[2] = -y[0], -y[2]
+    lm = float(comp.loss(jnp.asarray(ym), args))
+    return (ym, lm) if np.isfinite(lm) and lm < best[1] else best
 
 
 def _finish(comp: _Compiled, template, views, targets, y, res_code, steps, args) -> FitResult:

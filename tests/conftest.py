@@ -5,10 +5,21 @@ from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+import tempfile
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+#: One persistent compilation cache for the whole suite: every xdist worker, the command-line
+#: runs inside the tests (``WILTFIT_CACHE_DIR``) and the notebook kernels. A fit solver compiled
+#: by one of them is loaded by the others (JAX keys each entry by program, version and flags, so
+#: entries of other code versions are never used).
+JAX_CACHE = Path(tempfile.gettempdir()) / "wiltfit-test-jax-cache"
+os.environ["WILTFIT_CACHE_DIR"] = str(JAX_CACHE)
+jax.config.update("jax_compilation_cache_dir", str(JAX_CACHE))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 import pytest
 

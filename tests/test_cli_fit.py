@@ -13,11 +13,14 @@ TRAIT_KEYS = {"tip_drop_cm", "droop_angle_deg", "projected_area_cm2"}
 
 
 @pytest.fixture(autouse=True)
-def _private_cache(tmp_path_factory, monkeypatch):
-    """Keep the CLI's compilation cache out of the user's home, and JAX's config as it was."""
+def _suite_cache(monkeypatch):
+    """The CLI's compilation cache is the suite's (conftest.JAX_CACHE), never the user's home;
+    JAX's config is left as it was."""
     import jax
 
-    monkeypatch.setenv("WILTFIT_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax-cache"))
+    from conftest import JAX_CACHE
+
+    monkeypatch.setenv("WILTFIT_CACHE_DIR", str(JAX_CACHE))
     before = jax.config.jax_compilation_cache_dir
     yield
     jax.config.update("jax_compilation_cache_dir", before)
@@ -234,14 +237,11 @@ def test_a_failure_while_writing_leaves_nothing_behind(case_dir, tmp_path, monke
 @pytest.fixture(scope="module")
 def fitted(case_dir, tmp_path_factory):
     """One `wiltfit fit` run on the synthetic case with its scan as the template."""
-    import os
-
     import wiltfit.fit
 
     if not hasattr(wiltfit.fit, "fit_photo"):  # pragma: no cover - until the fit lands
         pytest.skip("wiltfit.fit.fit_photo is not in this checkout yet")
     out = tmp_path_factory.mktemp("fit") / "result"
-    os.environ["WILTFIT_CACHE_DIR"] = str(tmp_path_factory.getbasetemp() / "jax-cache")
     rc = main(_fit_argv(case_dir, out))
     return rc, out
 
@@ -286,11 +286,30 @@ def test_fit_outputs_are_readable(fitted):
     assert len(mesh.faces) > 50 and np.all(np.isfinite(mesh.vertices))
 
 
-def test_fit_fills_the_persistent_compilation_cache(fitted, tmp_path_factory):
+def test_fit_leaves_no_hidden_files(fitted):
     rc, out = fitted
-    cache = tmp_path_factory.getbasetemp() / "jax-cache"
-    assert rc == 0 and cache.is_dir() and any(cache.iterdir())
+    assert rc == 0
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_the_command_line_fills_its_persistent_compilation_cache(tmp_path):
+    """In a fresh process (JAX sets its cache up once per process): the CLI's cache set-up
+    points JAX at ``$WILTFIT_CACHE_DIR`` and compiled programs land there."""
+    import os
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    code = (
+        "import jax, jax.numpy as jnp\n"
+        "from wiltfit.cli._fit import _enable_cache, cache_dir\n"
+        "_enable_cache()\n"
+        "assert jax.config.jax_compilation_cache_dir == cache_dir()\n"
+        "jax.jit(lambda x: jnp.sin(x) @ x.T)(jnp.ones((64, 64))).block_until_ready()\n"
+    )
+    env = dict(os.environ, WILTFIT_CACHE_DIR=str(cache), JAX_PLATFORMS="cpu")
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
+    assert cache.is_dir() and any(cache.iterdir())
 
 
 def test_overlay_figure_is_written_atomically(case_dir, tmp_path):

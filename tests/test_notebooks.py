@@ -4,16 +4,11 @@ import os
 from pathlib import Path
 
 import pytest
+from conftest import JAX_CACHE
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
 
 
-def _kernel_cache(tmp_path):
-    """A cache folder shared by all notebook kernels (of this run, its xdist workers, and later
-    runs: JAX keys every entry by program, version and flags)."""
-    import tempfile
-
-    return Path(tempfile.gettempdir()) / "wiltfit-notebook-jax-cache"
 
 
 @pytest.mark.slow
@@ -25,9 +20,9 @@ def test_notebook_executes(path, tmp_path):
     env_backup = dict(os.environ)
     os.environ["MPLBACKEND"] = "Agg"
     os.environ["WILTFIT_NOTEBOOK_OUT"] = str(tmp_path)
-    # The notebook kernels share one persistent compilation cache, so a fit solver compiled by
-    # one notebook is reused by the next (this process's own JAX is left alone).
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_kernel_cache(tmp_path))
+    # The kernels use the suite's persistent compilation cache (conftest.JAX_CACHE), so a fit
+    # solver compiled by a test or another notebook is loaded, not compiled again.
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(JAX_CACHE)
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
     try:
         client = nbclient.NotebookClient(

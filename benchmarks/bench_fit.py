@@ -9,8 +9,8 @@
    error, tip drop).
 
 Run from the repository root:
-``.venv/bin/python benchmarks/bench_fit.py [--seed N] [--no-cli] [--scipy-nfev K] [--image-size WxH]`` (K = 0 lets SciPy
-run to its own convergence).
+``.venv/bin/python benchmarks/bench_fit.py [--seeds 0,1,2] [--no-cli] [--scipy-nfev K] [--image-size WxH]`` (K = 0, the
+default, lets SciPy run to its own convergence).
 """
 
 from __future__ import annotations
@@ -37,8 +37,10 @@ from wiltfit import synth  # noqa: E402
 from wiltfit.fit import (  # noqa: E402
     _N_POSE,
     _OFF,
+    _REFINE_SHARPNESS,
     _STAGE1,
     _STAGE2,
+    _refine_priors,
     View,
     _compiled,
     _finish,
@@ -107,7 +109,7 @@ def _softplus(x):
 class NumpyResidual:
     """The residual of :mod:`wiltfit.fit` for one side view, in NumPy."""
 
-    def __init__(self, model, comp, target: ViewTarget, weights, robust_px):
+    def __init__(self, model, comp, target: ViewTarget, weights, robust_px, sharpness=1.0):
         from wiltfit.kinematics import depth_levels
 
         lay = comp.layout
@@ -124,6 +126,7 @@ class NumpyResidual:
         self.anchor = np.asarray(target.camera.anchor, float)
         self.w = {k: float(v) for k, v in weights.items()}
         self.robust = robust_px
+        self.sharp = float(sharpness)
         self.B = lay.B
         self.D2 = lay.D2
 
@@ -150,11 +153,12 @@ class NumpyResidual:
         gc = np.clip(g, 0, G - 1)
         sd = map_coordinates(tg["sdf"], [gc[:, 1], gc[:, 0]], order=1, mode="nearest")
         sd = sd + tg["cell"] * (np.linalg.norm(g - gc, axis=1))
-        r_in = _softplus(sd) / math.sqrt(pts.shape[0])
+        k = self.sharp
+        r_in = _softplus(k * sd) / k / math.sqrt(pts.shape[0])
         S = tg["samples"]
         tri = px[self.faces]
         d = _tri_dist(S[:, None, :], tri[None]).min(axis=1)
-        d = _softplus(d) + 1e-3
+        d = _softplus(k * d) / k + 1e-3
         c = self.robust
         r_cov = np.sqrt(0.5 * tg["weights"]) * c * np.sqrt(np.log1p((d / c) ** 2))
         n = lay.n_joints
@@ -166,6 +170,7 @@ class NumpyResidual:
             math.sqrt(w["z"] / n) * (zz - w["z_center"]),
             math.sqrt(w["shape"]) * coef[[1, 2]],
             np.array([w["roll"] * p[2], w["scale"] * p[3]]),
+            math.sqrt(w["offset"]) * off.ravel(),  # the base pixel is given
         ]
         return np.concatenate([r_in, r_cov, *prior])
 
@@ -179,15 +184,25 @@ def scipy_fit(model, comp, view: View, robust, max_nfev=60):
         coef0[3] = -2.0
     best = None
     nfev = 0
+    # the same three stages as wiltfit.fit: starts, mirror image, everything, sharp refinement
     f1 = NumpyResidual(model, comp, target, _STAGE1, robust)
-    for az, inc in _start_poses([view], model):
+    for az, inc in _start_poses([view], model, lay.symmetric):
         y0 = lay.pack(az, inc, 0.0, 0.0, np.zeros((1, 2)), coef0, np.zeros(lay.n_joints))
         s = scipy.optimize.least_squares(f1, y0, jac="2-point", method="trf", max_nfev=max_nfev)
         nfev += s.nfev
         if best is None or s.cost < best.cost:
             best = s
+    y = best.x.copy()
+    ym = y.copy()
+    ym[0], ym[2] = -y[0], -y[2]
+    if np.sum(f1(ym) ** 2) < np.sum(f1(y) ** 2):
+        y = ym
     f2 = NumpyResidual(model, comp, target, _STAGE2, robust)
-    s = scipy.optimize.least_squares(f2, best.x, jac="2-point", method="trf", max_nfev=max_nfev)
+    s = scipy.optimize.least_squares(f2, y, jac="2-point", method="trf", max_nfev=max_nfev)
+    nfev += s.nfev
+    w3 = dict(_STAGE2, **_refine_priors(_STAGE2))
+    f3 = NumpyResidual(model, comp, target, w3, robust, sharpness=_REFINE_SHARPNESS)
+    s = scipy.optimize.least_squares(f3, s.x, jac="2-point", method="trf", max_nfev=max_nfev)
     return s.x, nfev + s.nfev, target
 
 
@@ -232,40 +247,48 @@ def bench_cli(case, workdir: Path):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default="0,1,2", help="synthetic side-view cases, comma-separated")
     ap.add_argument("--no-cli", action="store_true")
-    ap.add_argument("--scipy-nfev", type=int, default=60, help="SciPy's max_nfev per stage and start (0: its own default)")
+    ap.add_argument("--scipy-nfev", type=int, default=0, help="SciPy's max_nfev per stage and start (0: its own default)")
     ap.add_argument("--image-size", default="400x320", help="side photo W x H, px (400x320 gives >= 20 px/cm)")
     a = ap.parse_args()
     size = tuple(int(x) for x in a.image_size.lower().split("x"))
-    case = synth.make_case(a.seed, view="side", image_size=size)
-    print(f"side view {size[0]}x{size[1]} px at {case.px_per_cm} px/cm")
-    m = case.model
-    kw = dict(template=m, px_per_cm=case.px_per_cm, base=tuple(case.base_px), view="side")
-    t0 = time.perf_counter()
-    fit_photo(case.mask, **kw)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    fit = fit_photo(case.mask, **kw)
-    warm = time.perf_counter() - t0
-    acc_jax = accuracy(fit, case)
-    print(f"fit_photo: first call (compiles) {first:.1f} s, after compile {warm:.2f} s, {fit.steps} solver steps")
-    print("  accuracy:", json.dumps(acc_jax))
-
-    comp = _compiled(m, 1, "levenberg-marquardt", 60)
-    view = View.orthographic(case.mask, px_per_cm=case.px_per_cm, view="side", base=tuple(case.base_px))
-    robust = 0.2 * m.length_cm * case.px_per_cm
-    t0 = time.perf_counter()
-    y, nfev, target = scipy_fit(m, comp, view, robust, a.scipy_nfev or None)
-    t_sp = time.perf_counter() - t0
+    seeds = [int(x) for x in a.seeds.split(",")]
     from wiltfit.fit import _args
 
-    args = _args([target], _STAGE2, np.zeros(comp.layout.n_params), [robust], [1.0])
-    sp_fit = _finish(comp, m, [view], [target], y, 0, nfev, args)
-    acc_sp = accuracy(sp_fit, case)
-    print(f"scipy least_squares (NumPy port, 2-point Jacobians): {t_sp:.2f} s, {nfev} residual evaluations")
-    print("  accuracy:", json.dumps(acc_sp))
-    print(f"ratio scipy / optimistix after compile: {t_sp / warm:.1f}x")
+    rows = []
+    for k, seed in enumerate(seeds):
+        case = synth.make_case(seed, view="side", image_size=size)
+        m = case.model
+        kw = dict(template=m, px_per_cm=case.px_per_cm, base=tuple(case.base_px), view="side")
+        if k == 0:
+            print(f"side view {size[0]}x{size[1]} px at {case.px_per_cm} px/cm")
+            t0 = time.perf_counter()
+            fit_photo(case.mask, **kw)
+            print(f"fit_photo, first call (compiles): {time.perf_counter() - t0:.1f} s")
+        t0 = time.perf_counter()
+        fit = fit_photo(case.mask, **kw)
+        warm = time.perf_counter() - t0
+        acc_jax = accuracy(fit, case)
+
+        comp = _compiled(m, 1, "levenberg-marquardt", 60)
+        view = View.orthographic(case.mask, px_per_cm=case.px_per_cm, view="side", base=tuple(case.base_px))
+        robust = 0.2 * m.length_cm * case.px_per_cm
+        t0 = time.perf_counter()
+        y, nfev, target = scipy_fit(m, comp, view, robust, a.scipy_nfev or None)
+        t_sp = time.perf_counter() - t0
+            args = _args([target], dict(_STAGE2, **_refine_priors(_STAGE2)), np.zeros(comp.layout.n_params), [robust], [1.0],
+                     sharpness=_REFINE_SHARPNESS, base_known=[True])
+        acc_sp = accuracy(_finish(comp, m, [view], [target], y, 0, nfev, args), case)
+        print(f"seed {seed}: optimistix {warm:.2f} s ({fit.steps} steps) {json.dumps(acc_jax)}")
+        print(f"        scipy      {t_sp:.2f} s ({nfev} residual evaluations) {json.dumps(acc_sp)}  ratio {t_sp / warm:.1f}x")
+        rows.append((warm, t_sp, acc_jax, acc_sp))
+    tj, ts = sum(r[0] for r in rows), sum(r[1] for r in rows)
+    med = lambda key, i: float(np.median([r[i][key] for r in rows]))  # noqa: E731
+    print(f"over {len(rows)} cases: optimistix {tj / len(rows):.2f} s per leaf, scipy {ts / len(rows):.2f} s per leaf, "
+          f"ratio {ts / tj:.1f}x")
+    for key in ("iou", "midvein_bone_err_deg", "tip_drop_err_frac"):
+        print(f"  median {key}: optimistix {med(key, 2)}, scipy {med(key, 3)}")
 
     if not a.no_cli:
         with tempfile.TemporaryDirectory() as d:

@@ -6,14 +6,20 @@ construction. ``z`` is a low-dimensional profile along each vein (a quadratic in
 position for the midvein; one shared quadratic plus an offset per vein for the others) plus a
 per-joint correction. The fit is coarse-to-fine and uses one compiled solver throughout:
 
-1. from a flat leaf and a few starting poses, pose + profiles (the per-joint corrections pinned
-   at zero by a stiff prior);
-2. from the best of those, everything, with a weak prior and smoothness along each vein.
+1. from a flat leaf and a few starting poses (three inclinations), pose + profiles (the
+   per-joint corrections pinned at zero by a stiff prior); a side view cannot tell a leaf from
+   its mirror image in Y, so the best result's mirror image is weighed by one residual
+   evaluation instead of being solved from its own starts;
+2. from the best of those, everything, with a weak prior and smoothness along each vein;
+3. from there, the same with a sharper residual (the softplus of the chamfer at 4/px instead
+   of 1/px) and priors a hundred times weaker, to place the leaf's edge to a fraction of a
+   pixel.
 
 The residual (:mod:`wiltfit.residual`) is a two-sided chamfer between the projected mesh
 vertices and each view's silhouette, in px, minimised with ``optimistix.least_squares``
-(Levenberg–Marquardt unless told otherwise). Changing data — the silhouettes, the stage weights,
-a warm start — travel through ``args``, so a template compiles once for all photos.
+(Levenberg–Marquardt unless told otherwise, its damped normal equations solved by Cholesky).
+Changing data — the silhouettes, the stage weights and sharpness, a warm start — travel through
+``args``, so a template compiles once for all photos and stages.
 
 Results carry the fitted t and pose, the rms residual (px), the IoU between the rendered fit
 and each silhouette, standard errors from the Jacobian, the deformed mesh (world frame: +Z up,
@@ -104,6 +110,7 @@ class _Layout:
         self.faces = faces[pick]
         self.n_points = self.points.size + self.faces.shape[0]
         self.vein_of_joint = own
+        self.symmetric = _mirror_symmetric(verts, rest, float(model.length_cm))
 
     # slices of the flat parameter vector
     def split(self, y):
@@ -119,6 +126,18 @@ class _Layout:
 
     def pack(self, az, inc, roll, log_scale, offsets, coef, delta) -> np.ndarray:
         return np.concatenate([[az, inc, roll, log_scale], np.ravel(offsets) / _OFF, coef, delta])
+
+
+def _mirror_symmetric(verts: np.ndarray, rest: np.ndarray, length: float) -> bool:
+    """Whether the flat leaf (mesh vertices and joints) is its own mirror image in Y, as the
+    presets are: then a side view's two mirror-image fits are the same fit."""
+    from scipy.spatial import cKDTree
+
+    tol = 1e-6 * max(length, 1e-9)
+    for pts in (verts[:, :2], rest[:, :2]):
+        if cKDTree(pts).query(pts * np.array([1.0, -1.0]))[0].max() > tol:
+            return False
+    return True
 
 
 def _farthest_points(xy: np.ndarray, k: int) -> np.ndarray:
@@ -176,6 +195,8 @@ def _make_residual(model, layout: _Layout):
             jnp.sqrt(w["z"] / n) * (z - w["z_center"]),
             jnp.sqrt(w["shape"]) * coef[jnp.array([1, 2])],
             jnp.array([w["roll"] * p[2], w["scale"] * p[3]]),
+            # a base pixel the user gave stays near where they put it (px)
+            jnp.sqrt(w["offset"]) * jnp.ravel(off) * args["base_known"],
             jnp.sqrt(w["ref"] / n) * (y[_N_POSE + 2 * layout.n_views :] - args["y_ref"][_N_POSE + 2 * layout.n_views :]),
         ]
         return jnp.concatenate(res)
@@ -418,16 +439,18 @@ def _jsonable(d):
 # ----------------------------------------------------------------------------- fitting
 # stage 1 pins roll and scale harder: on a nearly edge-on side view a smaller, rolled leaf can
 # mimic the silhouette of a wrongly turned one (a wrong-pose local minimum)
-_STAGE1 = dict(delta=100.0, smooth=1.0, z=0.02, z_center=0.0, shape=0.002, roll=5.0, scale=30.0, ref=0.0)
-_STAGE2 = dict(delta=0.02, smooth=0.5, z=0.02, z_center=0.0, shape=0.002, roll=0.5, scale=2.0, ref=0.0)
+_STAGE1 = dict(delta=100.0, smooth=1.0, z=0.02, z_center=0.0, shape=0.002, roll=5.0, scale=30.0, ref=0.0, offset=0.02)
+_STAGE2 = dict(delta=0.02, smooth=0.5, z=0.02, z_center=0.0, shape=0.002, roll=0.5, scale=10.0, ref=0.0, offset=0.02)
 # stage 3 sharpens the residual's softplus (1/px; stages 1 and 2 use 1) so that points on the
 # right side of an edge cost ~nothing, and weakens the shape priors (x this factor): from the
-# true state, this residual's minimum keeps the rendered leaf at IoU 0.97-0.99 with its mask
-_REFINE_SHARPNESS = 4.0
+# true state, this residual's minimum keeps the rendered leaf at IoU 0.97-0.99 with its mask.
+# Scale is held to the template's length (a 5 % change costs 0.25 px^2) and a base pixel the
+# user gave to within a few px (``offset``, per px^2).
+_REFINE_SHARPNESS = 4.0  # 1/px (a further stage at 8/px measured no better)
 _REFINE_PRIOR = 0.01
 
 
-def _args(targets, weights, y_ref, robust, view_weight, colscale=None, sharpness=1.0):
+def _args(targets, weights, y_ref, robust, view_weight, colscale=None, sharpness=1.0, base_known=None):
     y_ref = np.asarray(y_ref, dtype=float)
     return dict(
         sharpness=jnp.asarray(sharpness, dtype=float),
@@ -437,6 +460,9 @@ def _args(targets, weights, y_ref, robust, view_weight, colscale=None, sharpness
         y_ref=jnp.asarray(y_ref, dtype=float),
         robust_px=jnp.asarray(robust, dtype=float),
         view_weight=jnp.asarray(view_weight, dtype=float),
+        base_known=jnp.asarray(
+            np.zeros(2 * len(targets)) if base_known is None else np.repeat(np.asarray(base_known, dtype=float), 2)
+        ),
     )
 
 
@@ -464,8 +490,9 @@ def _run_on(comp: "_Compiled", y0, args):
     return y, res, n, loss
 
 
-def _start_poses(views: Sequence[View], template) -> list[tuple[float, float]]:
-    """(azimuth, inclination) starts in radians from the silhouettes' layout."""
+def _start_poses(views: Sequence[View], template, symmetric: bool = False) -> list[tuple[float, float]]:
+    """(azimuth, inclination) starts in radians from the silhouettes' layout. A side view of
+    a leaf that is not its own mirror image gets both mirror images of every start."""
     top = [v for v in views if v.view == "top"]
     if top:
         v = top[0]
@@ -486,9 +513,10 @@ def _start_poses(views: Sequence[View], template) -> list[tuple[float, float]]:
         az0 = base_az
     else:
         az0 = deg(30)
-    # three inclinations; the mirror image in Y (-azimuth, -roll), which a side view cannot tell
-    # apart, is weighed after the first stage (:func:`_mirror`)
-    starts = [(az0, inc) for inc in (0.0, 0.35, 0.7)]
+    # three inclinations; for a symmetric leaf the mirror image in Y (-azimuth, -roll), which a
+    # side view cannot tell apart, is only weighed after the first stage (:func:`_mirror`)
+    signs = (1.0,) if symmetric else (1.0, -1.0)
+    starts = [(sgn * az0, inc) for inc in (0.0, 0.35, 0.7) for sgn in signs]
     if flip:
         starts = [(math.pi - a_, i) for a_, i in starts]
     return starts
@@ -555,7 +583,7 @@ def fit_views(
             raise WiltfitError("warm_start must be a FitResult of the same template and number of views")
         y_ref = np.asarray(warm_start.params, dtype=float)
     if starts is None:
-        starts_r = _start_poses(views, template)
+        starts_r = _start_poses(views, template, lay.symmetric)
     else:
         starts_r = [(math.radians(a), math.radians(i)) for a, i in starts]
     coef0 = np.zeros(lay.n_coef)
@@ -563,37 +591,51 @@ def fit_views(
     if lay.n_coef > 3:
         coef0[3] = -2.0
     # stage 1: pose and profiles from a flat leaf, from each starting pose
-    args1 = _args(targets, _STAGE1, y_ref, robust, vw)
-    best = None
+    bk = [v.base_known for v in views]
+    args1 = _args(targets, _STAGE1, y_ref, robust, vw, base_known=bk)
+    found = []
     for az, inc in starts_r:
         y0 = lay.pack(az, inc, 0.0, 0.0, np.zeros((len(views), 2)), coef0, np.zeros(lay.n_joints))
         y, res, n, loss = _run(comp, y0, args1)
         steps += n
-        if np.isfinite(loss) and (best is None or loss < best[1]):
-            best = (np.asarray(y), loss)
-    if best is not None and all(v.view == "side" for v in views):
-        best = _mirror(comp, best, args1)
-    # stage 2: everything, from the best of stage 1 and, in a time series, from the previous
-    # frame (pulled toward it by the temporal term); the lower cost wins
+        if np.isfinite(loss):
+            found.append((np.asarray(y), loss))
+    found.sort(key=lambda b: b[1])
+    # only the best goes on (going on from the best two measured no better, at 1.3x the time)
+    froms = found[:1]
+    if all(v.view == "side" for v in views):
+        froms = [_mirror(comp, b, args1) for b in froms]
+    froms = [b[0] for b in froms]
+    # stages 2 and 3 from the best of stage 1 and, in a time series, from the previous frame
+    # (pulled toward it by the temporal term); the lowest final cost wins
     w2 = dict(_STAGE2, ref=temporal_weight if warm_start is not None else 0.0)
-    args2 = _args(targets, w2, y_ref, robust, vw)
-    froms = ([best[0]] if best is not None else []) + ([y_ref] if warm_start is not None else [])
+    args2 = _args(targets, w2, y_ref, robust, vw, base_known=bk)
+    # stage 3: sharper residuals (closer to the silhouette's edge) and weaker priors
+    args3 = [_args(targets, dict(w2, **_refine_priors(w2)), y_ref, robust, vw, sharpness=_REFINE_SHARPNESS, base_known=bk)]
+    froms += [y_ref] if warm_start is not None else []
     if not froms:
         froms = [y0]
     final = None
     for ys in froms:
         y, res, n, loss = _run_on(comp, ys, args2)
         steps += n
-        if final is None or (np.isfinite(loss) and loss < final[3]):
-            final = (y, res, n, loss)
-    y, res = final[0], final[1]
-    # stage 3: a sharper residual (closer to the silhouette's edge) and weaker priors, from there
-    args3 = _args(targets, dict(w2, **_refine_priors(w2)), y_ref, robust, vw, sharpness=_REFINE_SHARPNESS)
-    y3, res3, n3, loss3 = _run_on(comp, y, args3)
-    steps += n3
-    if np.isfinite(loss3):
-        y, res, args2 = y3, res3, args3
+        cand = (0, loss, y, res, args2)
+        for stage, a3 in enumerate(args3, start=1):
+            if not np.isfinite(cand[1]):
+                break
+            y3, res3, n3, loss3 = _run_on(comp, cand[2], a3)
+            steps += n3
+            if np.isfinite(loss3):
+                cand = (stage, loss3, y3, res3, a3)
+        # the candidate that went through the most stages, then the lowest cost, wins
+        if final is None or _rank(cand) > _rank(final):
+            final = cand
+    y, res, args2 = final[2], final[3], final[4]
     return _finish(comp, template, views, targets, np.asarray(y), int(res), steps, args2)
+
+
+def _rank(cand) -> tuple:
+    return (cand[0], -cand[1] if np.isfinite(cand[1]) else -np.inf)
 
 
 def _refine_priors(w: dict) -> dict:
@@ -835,7 +877,7 @@ def fit_batch(
     """Fit many leaves of one template at once, the solver ``vmap``-ed over the cases.
 
     Every case must have the same number and kinds of views. Each stage runs once for all
-    cases (and once per starting pose in the first stage).
+    cases (and once per starting pose in the first stage), as in :func:`fit_views`.
     """
     cases = [list(c) for c in cases]
     if not cases:
@@ -850,16 +892,17 @@ def fit_batch(
     L = float(template.length_cm)
     targets = [[ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf) for v in c] for c in cases]
     robust = [[0.2 * L * float(v.camera.px_per_cm) for v in c] for c in cases]
+    known = [[v.base_known for v in c] for c in cases]
     y_ref = np.zeros(lay.n_params)
     coef0 = np.zeros(lay.n_coef)
     coef0[0] = -2.0
     if lay.n_coef > 3:
         coef0[3] = -2.0
 
-    def stacked(weights, ys):
+    def stacked(weights, ys, sharpness=1.0):
         argl, cols = [], []
-        for tg, rb, y in zip(targets, robust, ys):
-            a = _args(tg, weights, y_ref, rb, np.ones(nv))
+        for tg, rb, y, bk in zip(targets, robust, ys, known):
+            a = _args(tg, weights, y_ref, rb, np.ones(nv), sharpness=sharpness, base_known=bk)
             J = np.asarray(comp.jac(jnp.asarray(y), a))
             col = np.linalg.norm(J, axis=0)
             col = np.clip(np.where(np.isfinite(col), col, 1.0), 1e-3 * max(np.nanmax(col), 1e-12), None)
@@ -868,7 +911,7 @@ def fit_batch(
         return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *argl), np.stack(cols)
 
     per_case_starts = [
-        _start_poses(c, template) if starts is None else [(math.radians(a), math.radians(i)) for a, i in starts]
+        _start_poses(c, template, lay.symmetric) if starts is None else [(math.radians(a), math.radians(i)) for a, i in starts]
         for c in cases
     ]
     n_starts = min(len(s) for s in per_case_starts)
@@ -884,12 +927,23 @@ def fit_batch(
             li = float(loss[i])
             if np.isfinite(li) and (best[i] is None or li < best[i][1]):
                 best[i] = (ys[i], li)
+    if all(k == "side" for k in kinds):
+        for i, b in enumerate(best):
+            if b is not None:
+                best[i] = _mirror(comp, b, _args(targets[i], _STAGE1, y_ref, robust[i], np.ones(nv), base_known=known[i]))
     y1 = [b[0] if b is not None else y0[i] for i, b in enumerate(best)]
     args, cols = stacked(_STAGE2, y1)
     ys, res, n, loss = comp.solve_batch(jnp.asarray(np.stack(y1) * cols), args)
+    steps += np.asarray(n, dtype=int)
     ys = np.asarray(ys) / cols
+    w3 = dict(_STAGE2, **_refine_priors(_STAGE2))
+    args, cols = stacked(w3, list(ys), sharpness=_REFINE_SHARPNESS)
+    ys3, res3, n3, loss3 = comp.solve_batch(jnp.asarray(ys * cols), args)
+    steps += np.asarray(n3, dtype=int)
+    ys3 = np.asarray(ys3) / cols
     out = []
     for i, c in enumerate(cases):
-        a = _args(targets[i], _STAGE2, y_ref, robust[i], np.ones(nv))
-        out.append(_finish(comp, template, c, targets[i], ys[i], int(res[i]), int(steps[i] + n[i]), a))
+        a = _args(targets[i], w3, y_ref, robust[i], np.ones(nv), sharpness=_REFINE_SHARPNESS, base_known=known[i])
+        yi, ri = (ys3[i], res3[i]) if np.isfinite(float(loss3[i])) else (ys[i], res[i])
+        out.append(_finish(comp, template, c, targets[i], yi, int(ri), int(steps[i]), a))
     return out

@@ -277,7 +277,7 @@ def main():
         t0 = time.perf_counter()
         y, nfev, target = scipy_fit(m, comp, view, robust, a.scipy_nfev or None)
         t_sp = time.perf_counter() - t0
-            args = _args([target], dict(_STAGE2, **_refine_priors(_STAGE2)), np.zeros(comp.layout.n_params), [robust], [1.0],
+        args = _args([target], dict(_STAGE2, **_refine_priors(_STAGE2)), np.zeros(comp.layout.n_params), [robust], [1.0],
                      sharpness=_REFINE_SHARPNESS, base_known=[True])
         acc_sp = accuracy(_finish(comp, m, [view], [target], y, 0, nfev, args), case)
         print(f"seed {seed}: optimistix {warm:.2f} s ({fit.steps} steps) {json.dumps(acc_jax)}")

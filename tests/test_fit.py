@@ -150,7 +150,7 @@ def test_bad_fit_input_raises_naming_the_parameter(side_fits):
 @pytest.fixture(scope="module")
 def two_view_fits(side_fits):
     out = []
-    for case, side_fit in side_fits[:2]:
+    for case, side_fit in side_fits:
         seed = int(case.truth["seed"])
         top = synth.make_case(seed, view="top", px_per_cm=case.px_per_cm, **SIDE)
         views = [
@@ -173,7 +173,11 @@ def test_side_and_top_views_recover_every_bone_and_resolve_the_side_view_ambigui
         two.append(np.median(bone_errors_deg(both.joints / both.pose["scale"], tj, bones, parent, mirror_ok=False)))
         assert both.iou > 0.8
     print("all-bone median errors, side only:", np.round(one, 2), "side + top:", np.round(two, 2))
-    assert np.median(two) <= 4.0
+    # the target: median <= 2 deg over all joints, secondaries included (measured over
+    # the 10 cases: 0.94 deg, every case <= 1.8 deg); a single side view leaves some cases
+    # ambiguous (its mirror image, or a leaf turned the other way: 36 deg on seed 0)
+    assert np.median(two) <= 2.0
+    assert np.max(two) <= 4.0
     assert np.mean(two) < np.mean(one)
 
 

@@ -154,3 +154,31 @@ def _from_pil(im, what: str, max_pixels: int) -> np.ndarray:
         im = Image.alpha_composite(bg, rgba)
     a = np.asarray(im.convert("RGB"), dtype=np.uint8)
     return _as_rgb_array(a, what)
+
+
+def check_pixel(p, name: str, shape: tuple[int, int], *, what: str = "image", index: bool = False) -> np.ndarray:
+    """Validate a pixel ``(u, v)`` = (column, row) in an image of ``shape`` ``(H, W)``.
+
+    With ``index=True`` it must address a pixel (``0 <= u < W``, ``0 <= v < H``, e.g. a seed to
+    look up); otherwise it may lie anywhere on the image, up to its outer pixel edges
+    (``-0.5 <= u <= W - 0.5``), as a sub-pixel landmark does. Returns it as float64.
+
+    Raises
+    ------
+    WiltfitError
+        Naming ``name`` when ``p`` is not two finite numbers or lies outside the ``what``.
+    """
+    h, w = int(shape[0]), int(shape[1])
+    a = np.asarray(p)
+    if a.ndim != 1:
+        raise WiltfitError(f"{name} must be a pixel (u, v); got ndim {a.ndim}")
+    if a.shape != (2,):
+        raise WiltfitError(f"{name} must be a pixel (u, v); got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
+        raise WiltfitError(f"{name} must be a finite pixel (u, v); got {p!r}")
+    a = a.astype(np.float64)
+    u, v = a
+    inside = (0 <= u < w and 0 <= v < h) if index else (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5)
+    if not inside:
+        raise WiltfitError(f"{name} ({u:g}, {v:g}) lies outside the {w}x{h} {what}")
+    return a

@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Bool, Float, UInt8
 
 from ._errors import WiltfitError
-from .images import load_image
+from .images import check_pixel, load_image
 from .outline import Outline
 
 __all__ = ["ScanTemplate", "template_from_scan", "find_base_tip", "VENATIONS"]
@@ -118,19 +118,7 @@ def _check_points(p, name: str) -> np.ndarray:
 
 
 def _check_pixel(p, name: str, h: int, w: int) -> np.ndarray | None:
-    if p is None:
-        return None
-    a = np.asarray(p)
-    if a.ndim != 1:
-        raise WiltfitError(f"{name} must be a pixel (u, v); got ndim {a.ndim}")
-    if a.shape != (2,):
-        raise WiltfitError(f"{name} must be a pixel (u, v); got shape {a.shape}")
-    if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
-        raise WiltfitError(f"{name} must be a finite pixel (u, v); got {p!r}")
-    a = a.astype(np.float64)
-    if not (-0.5 <= a[0] <= w - 0.5 and -0.5 <= a[1] <= h - 0.5):
-        raise WiltfitError(f"{name} ({a[0]:g}, {a[1]:g}) lies outside the {w}x{h} scan")
-    return a
+    return None if p is None else check_pixel(p, name, (h, w), what="scan")
 
 
 # ------------------------------------------------------------------------------------------

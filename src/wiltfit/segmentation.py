@@ -22,7 +22,7 @@ import numpy as np
 from jaxtyping import Bool, Float, UInt8
 
 from ._errors import WiltfitError
-from .images import load_image
+from .images import check_pixel, load_image
 
 __all__ = [
     "segment_leaf",
@@ -301,17 +301,8 @@ def _grabcut(image: np.ndarray, mask: np.ndarray, iterations: int) -> np.ndarray
 
 
 def _check_point(p, name: str, h: int, w: int) -> tuple[float, float]:
-    a = np.asarray(p)
-    if a.ndim != 1:
-        raise WiltfitError(f"{name} must be a pixel (u, v); got ndim {a.ndim}")
-    if a.shape != (2,):
-        raise WiltfitError(f"{name} must be a pixel (u, v); got shape {a.shape}")
-    if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
-        raise WiltfitError(f"{name} must be a finite numeric pixel (u, v); got {p!r}")
-    u, v = float(a[0]), float(a[1])
-    if not (0 <= u < w and 0 <= v < h):
-        raise WiltfitError(f"{name} ({u:g}, {v:g}) lies outside the {w}x{h} image")
-    return u, v
+    u, v = check_pixel(p, name, (h, w), index=True)
+    return float(u), float(v)
 
 
 def _check_roi(roi, h: int, w: int) -> tuple[int, int, int, int]:

@@ -178,7 +178,8 @@ def _save_atomic(fig, path: Path, dpi: int) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".{fmt}", dir=path.parent)
     os.close(fd)
     try:
-        fig.savefig(tmp, dpi=dpi, format=fmt)
+        # "tight": the 3D axes' labels reach beyond what the constrained layout reserves
+        fig.savefig(tmp, dpi=dpi, format=fmt, bbox_inches="tight", pad_inches=0.08)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:

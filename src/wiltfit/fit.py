@@ -843,9 +843,9 @@ def fit_photo(
     if view not in ("side", "top"):
         raise WiltfitError(f"view must be 'side' or 'top'; got {view!r}")
     if base is not None:
-        b = np.asarray(base, dtype=float)
-        if b.shape != (2,) or not np.all(np.isfinite(b)):
-            raise WiltfitError(f"base must be a pixel (u, v); got {base!r}")
+        from .images import finite_vector
+
+        base = finite_vector(base, "base", 2, "a pixel (u, v)")
     mask, sdf = _silhouette_of(photo, seed=None)
     return fit_views([View.orthographic(mask, px_per_cm=s, view=view, base=base, sdf=sdf)], template, **kwargs)
 

@@ -156,6 +156,19 @@ def _from_pil(im, what: str, max_pixels: int) -> np.ndarray:
     return _as_rgb_array(a, what)
 
 
+def finite_vector(p, name: str, n: int, what: str) -> np.ndarray:
+    """``p`` as a float64 vector of ``n`` finite numbers, else a :class:`WiltfitError` saying
+    that ``name`` must be ``what`` (e.g. ``"a pixel (u, v)"``)."""
+    a = np.asarray(p)
+    if a.ndim != 1:
+        raise WiltfitError(f"{name} must be {what}; got ndim {a.ndim}")
+    if a.shape != (n,):
+        raise WiltfitError(f"{name} must be {what}; got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
+        raise WiltfitError(f"{name} must be {what} of finite numbers; got {p!r}")
+    return a.astype(np.float64)
+
+
 def check_pixel(p, name: str, shape: tuple[int, int], *, what: str = "image", index: bool = False) -> np.ndarray:
     """Validate a pixel ``(u, v)`` = (column, row) in an image of ``shape`` ``(H, W)``.
 
@@ -169,14 +182,7 @@ def check_pixel(p, name: str, shape: tuple[int, int], *, what: str = "image", in
         Naming ``name`` when ``p`` is not two finite numbers or lies outside the ``what``.
     """
     h, w = int(shape[0]), int(shape[1])
-    a = np.asarray(p)
-    if a.ndim != 1:
-        raise WiltfitError(f"{name} must be a pixel (u, v); got ndim {a.ndim}")
-    if a.shape != (2,):
-        raise WiltfitError(f"{name} must be a pixel (u, v); got shape {a.shape}")
-    if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
-        raise WiltfitError(f"{name} must be a finite pixel (u, v); got {p!r}")
-    a = a.astype(np.float64)
+    a = finite_vector(p, name, 2, "a pixel (u, v)")
     u, v = a
     inside = (0 <= u < w and 0 <= v < h) if index else (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5)
     if not inside:

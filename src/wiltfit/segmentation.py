@@ -22,7 +22,7 @@ import numpy as np
 from jaxtyping import Bool, Float, UInt8
 
 from ._errors import WiltfitError
-from .images import check_pixel, load_image
+from .images import check_pixel, finite_vector, load_image
 
 __all__ = [
     "segment_leaf",
@@ -306,13 +306,7 @@ def _check_point(p, name: str, h: int, w: int) -> tuple[float, float]:
 
 
 def _check_roi(roi, h: int, w: int) -> tuple[int, int, int, int]:
-    a = np.asarray(roi)
-    if a.ndim != 1:
-        raise WiltfitError(f"roi must be a box (u0, v0, u1, v1); got ndim {a.ndim}")
-    if a.shape != (4,):
-        raise WiltfitError(f"roi must be a box (u0, v0, u1, v1); got shape {a.shape}")
-    if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
-        raise WiltfitError(f"roi must hold finite numbers; got {roi!r}")
+    a = finite_vector(roi, "roi", 4, "a box (u0, v0, u1, v1)")
     u0, v0, u1, v1 = (int(round(float(x))) for x in a)
     u0, u1 = max(0, u0), min(w, u1)
     v0, v1 = max(0, v0), min(h, v1)

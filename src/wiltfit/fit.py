@@ -8,8 +8,9 @@ per-joint correction. The fit is coarse-to-fine and uses one compiled solver thr
 
 1. from a flat leaf and a few starting poses (three inclinations), pose + profiles (the
    per-joint corrections pinned at zero by a stiff prior); a side view cannot tell a leaf from
-   its mirror image in Y, so the best result's mirror image is weighed by one residual
-   evaluation instead of being solved from its own starts;
+   its mirror image in Y: for a leaf that is its own mirror image (the presets) the best
+   result's mirror image is weighed by one residual evaluation, otherwise (a scan) both mirror
+   images of every start are solved;
 2. from the best of those, everything, with a weak prior and smoothness along each vein;
 3. from there, the same with a sharper residual (the softplus of the chamfer at 4/px instead
    of 1/px) and priors a hundred times weaker, to place the leaf's edge to a fraction of a
@@ -593,45 +594,40 @@ def fit_views(
     # stage 1: pose and profiles from a flat leaf, from each starting pose
     bk = [v.base_known for v in views]
     args1 = _args(targets, _STAGE1, y_ref, robust, vw, base_known=bk)
-    found = []
+    best = None
     for az, inc in starts_r:
         y0 = lay.pack(az, inc, 0.0, 0.0, np.zeros((len(views), 2)), coef0, np.zeros(lay.n_joints))
         y, res, n, loss = _run(comp, y0, args1)
         steps += n
-        if np.isfinite(loss):
-            found.append((np.asarray(y), loss))
-    found.sort(key=lambda b: b[1])
+        if np.isfinite(loss) and (best is None or loss < best[1]):
+            best = (np.asarray(y), loss)
     # only the best goes on (going on from the best two measured no better, at 1.3x the time)
-    froms = found[:1]
-    if all(v.view == "side" for v in views):
-        froms = [_mirror(comp, b, args1) for b in froms]
-    froms = [b[0] for b in froms]
+    if best is not None and all(v.view == "side" for v in views):
+        best = _mirror(comp, best, args1)
     # stages 2 and 3 from the best of stage 1 and, in a time series, from the previous frame
-    # (pulled toward it by the temporal term); the lowest final cost wins
+    # (pulled toward it by the temporal term); the lower final cost wins
     w2 = dict(_STAGE2, ref=temporal_weight if warm_start is not None else 0.0)
     args2 = _args(targets, w2, y_ref, robust, vw, base_known=bk)
-    # stage 3: sharper residuals (closer to the silhouette's edge) and weaker priors
-    args3 = [_args(targets, dict(w2, **_refine_priors(w2)), y_ref, robust, vw, sharpness=_REFINE_SHARPNESS, base_known=bk)]
-    froms += [y_ref] if warm_start is not None else []
+    # stage 3: a sharper residual (closer to the silhouette's edge) and weaker priors
+    args3 = _args(targets, dict(w2, **_refine_priors(w2)), y_ref, robust, vw, sharpness=_REFINE_SHARPNESS, base_known=bk)
+    froms = ([best[0]] if best is not None else []) + ([y_ref] if warm_start is not None else [])
     if not froms:
         froms = [y0]
-    final = None
+    final = None  # (stages done, cost, y, solver result, args)
     for ys in froms:
         y, res, n, loss = _run_on(comp, ys, args2)
         steps += n
-        cand = (0, loss, y, res, args2)
-        for stage, a3 in enumerate(args3, start=1):
-            if not np.isfinite(cand[1]):
-                break
-            y3, res3, n3, loss3 = _run_on(comp, cand[2], a3)
+        cand = (2, loss, y, res, args2)
+        if np.isfinite(loss):
+            y3, res3, n3, loss3 = _run_on(comp, y, args3)
             steps += n3
             if np.isfinite(loss3):
-                cand = (stage, loss3, y3, res3, a3)
-        # the candidate that went through the most stages, then the lowest cost, wins
+                cand = (3, loss3, y3, res3, args3)
+        # the candidate that went through more stages, then the lower cost, wins
         if final is None or _rank(cand) > _rank(final):
             final = cand
-    y, res, args2 = final[2], final[3], final[4]
-    return _finish(comp, template, views, targets, np.asarray(y), int(res), steps, args2)
+    _, _, y, res, args = final
+    return _finish(comp, template, views, targets, np.asarray(y), int(res), steps, args)
 
 
 def _rank(cand) -> tuple:

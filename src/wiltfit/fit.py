@@ -50,7 +50,9 @@ from .residual import ViewTarget, silhouette_residual
 __all__ = ["FitResult", "View", "fit_views", "fit_photo", "fit_series", "fit_batch", "render_mask", "iou"]
 
 #: A fit whose rendered leaf overlaps its silhouette less than this (IoU) is not converged.
-MIN_IOU = 0.7
+#: Measured on synthetic side views: right fits 0.86-0.99 (0.80-0.92 with a template from a
+#: scan), fits in a wrong pose (a segmentation that lost the thin tip) 0.53-0.73.
+MIN_IOU = 0.8
 _N_POSE = 4  # azimuth, inclination, roll (rad), log scale
 _OFF = 10.0  # px per unit of the image-offset parameters
 

@@ -5,9 +5,6 @@ the photo's scale and the base pixel (what ``wiltfit fit --px-per-cm --base`` gi
 with one template shares one compiled solver.
 """
 
-import math
-
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

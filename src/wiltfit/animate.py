@@ -20,13 +20,13 @@ Everything is written atomically (temporary file, then renamed into place).
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from jaxtyping import Float, Int
+from jaxtyping import Float
 
+from . import _atomic
 from ._errors import WiltfitError
 from .plant import Plant
 
@@ -143,22 +143,6 @@ def _to_world(tv, R, p):
 
 
 # ----------------------------------------------------------------------------- file output
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _keyframes(n_frames: int, max_targets: int | None) -> np.ndarray:
@@ -288,7 +272,7 @@ def write_glb(
     )
     gltf.set_binary_blob(bytes(blob))
     path = Path(path)
-    _atomic_write_bytes(path, b"".join(gltf.save_to_bytes()))
+    _atomic.write_bytes(path, b"".join(gltf.save_to_bytes()))
     return path
 
 
@@ -301,7 +285,7 @@ def write_frames(directory: str | os.PathLike, result: Wilt, *, every: int = 1) 
     out = []
     for k in range(0, result.n_frames, every):
         p = directory / f"frame_{k:04d}.ply"
-        _atomic_write_bytes(p, result.mesh(k).export(file_type="ply"))
+        _atomic.write_bytes(p, result.mesh(k).export(file_type="ply"))
         out.append(p)
     return out
 
@@ -366,5 +350,5 @@ def write_preview(
     images[0].save(buf, format="GIF", save_all=True, append_images=images[1:],
                    duration=int(1000 / fps), loop=0)
     path = Path(path)
-    _atomic_write_bytes(path, buf.getvalue())
+    _atomic.write_bytes(path, buf.getvalue())
     return path

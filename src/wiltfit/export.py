@@ -8,26 +8,14 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from pathlib import Path
 
+from . import _atomic
 from ._errors import WiltfitError
 
 __all__ = ["save_mesh", "FORMATS"]
 
 FORMATS = (".ply", ".obj", ".glb")
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _obj_name(stem: str) -> str:
@@ -90,9 +78,9 @@ def save_mesh(mesh, path: str | os.PathLike) -> Path:
     if not p.parent.is_dir():
         raise WiltfitError(f"path's folder does not exist: {str(p.parent)!r}")
     if suffix == ".ply":
-        _atomic_write(p, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
+        _atomic.write_bytes(p, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
     elif suffix == ".glb":
-        _atomic_write(p, trimesh.exchange.gltf.export_glb(trimesh.Scene(mesh), include_normals=False))
+        _atomic.write_bytes(p, trimesh.exchange.gltf.export_glb(trimesh.Scene(mesh), include_normals=False))
     else:
         from trimesh.exchange.obj import export_obj
 
@@ -103,8 +91,8 @@ def save_mesh(mesh, path: str | os.PathLike) -> Path:
                 include_texture=True, return_texture=True, mtl_name=f"{p.stem}.mtl",
             )
             for name, data in files.items():
-                _atomic_write(p.parent / name, data)
+                _atomic.write_bytes(p.parent / name, data)
         else:
             text = export_obj(mesh, include_texture=False)
-        _atomic_write(p, text.encode("utf-8"))
+        _atomic.write_bytes(p, text.encode("utf-8"))
     return p

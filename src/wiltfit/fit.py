@@ -35,13 +35,12 @@ import weakref
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Bool, Float
 
 from ._errors import WiltfitError
 from .camera import OrthographicCamera, PinholeCamera, gravity_in_leaf, leaf_rotation, side_camera, top_camera

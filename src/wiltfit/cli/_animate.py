@@ -39,14 +39,12 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import json
-    import os
-    import shutil
-    import tempfile
     from pathlib import Path
 
     import numpy as np
     from tqdm.auto import tqdm
 
+    from .. import _atomic
     from .._errors import WiltfitError
 
     if args.frames < 2:
@@ -84,8 +82,7 @@ def run(args: argparse.Namespace) -> int:
                   avoid_collisions=not args.no_collisions, progress=show)
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
-    try:
+    with _atomic.folder(out) as tmp:
         with tqdm(total=4, desc="writing", disable=not show) as bar:
             write_frames(tmp / "frames", result)
             bar.update()
@@ -103,15 +100,5 @@ def run(args: argparse.Namespace) -> int:
             }
             (tmp / "animation.json").write_text(json.dumps(summary))
             bar.update()
-        if out.exists():
-            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old."))
-            os.replace(out, old / out.name)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     log.info("wrote %s (wilt.glb, preview.gif, frames/, animation.json)", out)
     return 0

@@ -182,16 +182,11 @@ def write_outputs(out, res, photo, summary: dict, *, target_mask, extra: dict | 
     ``out`` is either complete or untouched. ``extra`` maps further file names to bytes.
     """
     import json
-    import shutil
-    import tempfile
-    from pathlib import Path
-
+    from .. import _atomic
     from ..export import save_mesh
     from ..overlay import plot_fit_overlay
 
-    out = Path(out)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.resolve().parent))
-    try:
+    with _atomic.folder(out) as tmp:
         (tmp / "fit.json").write_text(json.dumps(_finite(summary), indent=1, allow_nan=False) + "\n")
         fitted = res.masks[0] if getattr(res, "masks", None) else None
         traits = res.traits
@@ -203,13 +198,6 @@ def write_outputs(out, res, photo, summary: dict, *, target_mask, extra: dict | 
         save_mesh(res.mesh, tmp / "leaf.glb")
         for name, data in (extra or {}).items():
             (tmp / name).write_bytes(data)
-        tmp.chmod(0o755)
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def run(args: argparse.Namespace) -> int:
@@ -330,21 +318,18 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
     """Fit several photos with one template; DIR/<photo>/ per fit and DIR/traits.csv."""
     import csv
     import io
-    import shutil
-    import tempfile
     import time
     from pathlib import Path
 
     from tqdm.auto import tqdm
 
-    from .. import __version__
+    from .. import __version__, _atomic
     from .._errors import WiltfitError
     from ..fit import fit_photo
 
     out = Path(args.out)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.resolve().parent))
     rows = []
-    try:
+    with _atomic.folder(out) as tmp:
         bar = tqdm(list(zip(paths, names, photos)), desc="wiltfit fit", unit="photo",
                    disable=bool(getattr(args, "quiet", False)))
         for path, name, photo in bar:
@@ -377,13 +362,6 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
         w.writeheader()
         w.writerows(rows)
         (tmp / "traits.csv").write_text(buf.getvalue())
-        tmp.chmod(0o755)
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     n_ok = sum(r["converged"] for r in rows)
     log.info("%s: %d of %d photos fitted; traits in %s", out, n_ok, len(rows), out / "traits.csv")
     return 0

@@ -59,13 +59,12 @@ def _size(text: str) -> tuple[int, int]:
 
 def _write_case(case, final, *, noisy: bool) -> None:
     """Write one case into a temporary sibling of ``final``, then rename it into place."""
-    import shutil
-    import tempfile
     from pathlib import Path
 
     import cv2
     import numpy as np
 
+    from .. import _atomic
     from .._errors import WiltfitError
     from ..synth import save_case
 
@@ -73,18 +72,10 @@ def _write_case(case, final, *, noisy: bool) -> None:
     if final.exists() and (not final.is_dir() or not {p.name for p in final.iterdir()} <= _FILES | {"noisy_mask.png"}):
         raise WiltfitError(f"--out {final} exists and holds other files; choose a new folder")
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
-    try:
+    with _atomic.folder(final) as tmp:
         save_case(case, tmp)
         if noisy:
             cv2.imwrite(str(tmp / "noisy_mask.png"), case.noisy_mask.astype(np.uint8) * 255)
-        tmp.chmod(0o755)  # mkdtemp makes it private
-        if final.exists():
-            shutil.rmtree(final)
-        tmp.rename(final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def run(args: argparse.Namespace) -> int:

@@ -78,6 +78,16 @@ def test_failed_write_leaves_no_file(wilted, tmp_path, monkeypatch):
     assert os.listdir(tmp_path) == []
 
 
+def test_saved_files_get_the_usual_mode(wilted, tmp_path):
+    """Written under a temporary name (created private) and renamed: the file still ends up
+    with the mode any new file gets (0666 less the umask), not owner-only."""
+    umask = os.umask(0)
+    os.umask(umask)
+    for suffix in (".ply", ".obj", ".glb"):
+        p = save_mesh(wilted[1], tmp_path / f"leaf{suffix}")
+        assert os.stat(p).st_mode & 0o777 == 0o666 & ~umask, suffix
+
+
 @pytest.mark.parametrize(
     "args, match",
     [

@@ -172,17 +172,12 @@ def plot_fit_overlay(
 
 
 def _save_atomic(fig, path: Path, dpi: int) -> None:
-    import tempfile
+    import io
+
+    from . import _atomic
 
     fmt = path.suffix.lstrip(".").lower() or "png"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".{fmt}", dir=path.parent)
-    os.close(fd)
-    try:
-        # "tight": the 3D axes' labels reach beyond what the constrained layout reserves
-        fig.savefig(tmp, dpi=dpi, format=fmt, bbox_inches="tight", pad_inches=0.08)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    buf = io.BytesIO()
+    # "tight": the 3D axes' labels reach beyond what the constrained layout reserves
+    fig.savefig(buf, dpi=dpi, format=fmt, bbox_inches="tight", pad_inches=0.08)
+    _atomic.write_bytes(path, buf.getvalue())

@@ -13,7 +13,8 @@ from wiltfit import WiltfitError, synth
 from wiltfit.fit import View, _args, _compiled, _STAGE2, fit_photo, fit_views
 from wiltfit.residual import ViewTarget
 
-N_CASES = 10
+N_CASES = 20  # side views (~0.8 s each once compiled)
+N_TWO_VIEW = 10
 N_NOISY = 10  # fits of noisy masks (~0.7 s each once compiled)
 # Side views as phenotyping cabinets take them are high-resolution (the photos in
 # shared/photos are 1600x1341 px); the synthetic side views here are 400x320 px at >= 20 px/cm,
@@ -69,12 +70,12 @@ def test_side_view_recovers_the_midvein_from_a_flat_start(side_fits):
     print("midvein median bone error per case (deg):", np.round(errs, 2))
     print("IoU per case:", np.round(ious, 3))
     print("tip drop error / length:", np.round(drops, 3))
-    # The targets: median <= 2 deg and tip drop within 3 % of the length (both met);
-    # IoU >= 0.97 is not reached (measured at 400x320 px: bone error median 0.88 deg, IoU
-    # 0.88-0.99, median 0.956, tip drop error median 0.3 %); this bound guards what is.
+    # The targets: median <= 2 deg, tip drop within 3 % of the length, IoU >= 0.97.
+    # Measured at 400x320 px over the 20 cases: bone error median 0.7 deg, tip drop error
+    # median 0.1 % (worst 0.5 %), IoU 0.93-0.99, median 0.977.
     assert np.median(errs) <= 2.0
     assert np.median(drops) <= 0.03
-    assert np.median(ious) >= 0.94
+    assert np.median(ious) >= 0.97
 
 
 def test_fitted_t_stays_in_the_unit_interval_and_traits_are_finite(side_fits):
@@ -99,10 +100,10 @@ def test_segmentation_noise_costs_little_accuracy(side_fits):
     # a fit that went wrong says so: every fit off by more than 5 deg is not converged, and
     # every fit that says it converged is within 5 deg
     assert all((e > 5.0) == (not ok) for e, ok in zip(errs, flags))
-    # the target: median <= 4 deg with 1 px of segmentation noise. Measured: 3.5, 1.9,
-    # 1.5, 19.4, 1.6, 16.0, 14.0, 1.2, 1.1, 12.5 deg (median 2.7). The four wrong ones are
+    # the target: median <= 4 deg with 1 px of segmentation noise. Measured: 1.6, 1.9,
+    # 1.0, 21.3, 1.4, 16.6, 18.1, 1.5, 0.9, 7.2 deg (median 1.8). The four wrong ones are
     # masks whose noise cut off the 1-2 px thin drooping tip: the fit curls the tip into
-    # what is left (their IoU 0.49-0.78 says so).
+    # what is left (their IoU 0.49-0.73 says so).
     assert np.median(errs) <= 4.0
 
 
@@ -151,7 +152,7 @@ def test_bad_fit_input_raises_naming_the_parameter(side_fits):
 @pytest.fixture(scope="module")
 def two_view_fits(side_fits):
     out = []
-    for case, side_fit in side_fits:
+    for case, side_fit in side_fits[:N_TWO_VIEW]:
         seed = int(case.truth["seed"])
         top = synth.make_case(seed, view="top", px_per_cm=case.px_per_cm, **SIDE)
         views = [
@@ -175,7 +176,7 @@ def test_side_and_top_views_recover_every_bone_and_resolve_the_side_view_ambigui
         assert both.iou > 0.8
     print("all-bone median errors, side only:", np.round(one, 2), "side + top:", np.round(two, 2))
     # the target: median <= 2 deg over all joints, secondaries included (measured over
-    # the 10 cases: 0.94 deg, every case <= 1.8 deg); a single side view leaves some cases
+    # the 10 cases: 0.37 deg, every case <= 1.8 deg); a single side view leaves some cases
     # ambiguous (its mirror image, or a leaf turned the other way: 36 deg on seed 0)
     assert np.median(two) <= 2.0
     assert np.max(two) <= 4.0

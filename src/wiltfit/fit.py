@@ -14,7 +14,11 @@ per-joint correction. The fit is coarse-to-fine and uses one compiled solver thr
 2. from the best of those, everything, with a weak prior and smoothness along each vein;
 3. from there, the same with a sharper residual (the softplus of the chamfer at 4/px instead
    of 1/px) and priors a hundred times weaker, to place the leaf's edge to a fraction of a
-   pixel.
+   pixel;
+4. once more from there with every vein but the midvein restarted from the t of the joint it
+   branches from; the lower cost wins. A side vein's tip is often caught wilted far more than
+   the rest of the vein (its lamina hides inside the silhouette, where nothing pulls it back),
+   and the restart frees it.
 
 The residual (:mod:`wiltfit.residual`) is a two-sided chamfer between the projected mesh
 vertices and each view's silhouette, in px, minimised with ``optimistix.least_squares``
@@ -627,8 +631,24 @@ def fit_views(
         # the candidate that went through more stages, then the lower cost, wins
         if final is None or _rank(cand) > _rank(final):
             final = cand
+    # stage 4: the side veins restarted, the lower cost wins
+    if final[0] == 3 and len(lay.veins) > 1:
+        y4, res4, n4, loss4 = _run_on(comp, _restart_veins(lay, final[2]), args3)
+        steps += n4
+        if np.isfinite(loss4) and loss4 < final[1]:
+            final = (3, loss4, y4, res4, args3)
     _, _, y, res, args = final
     return _finish(comp, template, views, targets, np.asarray(y), int(res), steps, args)
+
+
+def _restart_veins(lay: _Layout, y) -> np.ndarray:
+    """``y`` with every vein but the midvein wilting uniformly like the joint it branches from
+    (the profile coefficients folded into the per-joint corrections): the start of stage 4."""
+    p, off, coef, delta = lay.split(jnp.asarray(np.asarray(y, dtype=float)))
+    z = np.asarray(lay.z(coef, delta)).copy()
+    for v in lay.veins[1:]:
+        z[v[1:]] = z[v[0]]
+    return lay.pack(*np.asarray(p), np.asarray(off), np.zeros(lay.n_coef), z)
 
 
 def _rank(cand) -> tuple:
@@ -938,6 +958,17 @@ def fit_batch(
     ys3, res3, n3, loss3 = comp.solve_batch(jnp.asarray(ys * cols), args)
     steps += np.asarray(n3, dtype=int)
     ys3 = np.asarray(ys3) / cols
+    if len(lay.veins) > 1:  # stage 4: the side veins restarted, the lower cost wins per case
+        y4 = [_restart_veins(lay, y) for y in ys3]
+        args, cols = stacked(w3, y4, sharpness=_REFINE_SHARPNESS)
+        ys4, res4, n4, loss4 = comp.solve_batch(jnp.asarray(np.stack(y4) * cols), args)
+        steps += np.asarray(n4, dtype=int)
+        ys4 = np.asarray(ys4) / cols
+        res3, loss3 = np.array(res3), np.array(loss3)
+        for i in range(len(cases)):
+            l3, l4 = float(loss3[i]), float(loss4[i])
+            if np.isfinite(l4) and not (np.isfinite(l3) and l3 <= l4):
+                ys3[i], res3[i], loss3[i] = ys4[i], res4[i], l4
     out = []
     for i, c in enumerate(cases):
         a = _args(targets[i], w3, y_ref, robust[i], np.ones(nv), sharpness=_REFINE_SHARPNESS, base_known=known[i])

@@ -41,6 +41,7 @@ from wiltfit.fit import (  # noqa: E402
     _STAGE1,
     _STAGE2,
     _refine_priors,
+    _restart_veins,
     View,
     _compiled,
     _finish,
@@ -184,7 +185,8 @@ def scipy_fit(model, comp, view: View, robust, max_nfev=60):
         coef0[3] = -2.0
     best = None
     nfev = 0
-    # the same three stages as wiltfit.fit: starts, mirror image, everything, sharp refinement
+    # the same four stages as wiltfit.fit: starts, mirror image, everything, sharp refinement,
+    # the sharp refinement again with the side veins restarted (the lower cost wins)
     f1 = NumpyResidual(model, comp, target, _STAGE1, robust)
     for az, inc in _start_poses([view], model, lay.symmetric):
         y0 = lay.pack(az, inc, 0.0, 0.0, np.zeros((1, 2)), coef0, np.zeros(lay.n_joints))
@@ -203,7 +205,13 @@ def scipy_fit(model, comp, view: View, robust, max_nfev=60):
     w3 = dict(_STAGE2, **_refine_priors(_STAGE2))
     f3 = NumpyResidual(model, comp, target, w3, robust, sharpness=_REFINE_SHARPNESS)
     s = scipy.optimize.least_squares(f3, s.x, jac="2-point", method="trf", max_nfev=max_nfev)
-    return s.x, nfev + s.nfev, target
+    nfev += s.nfev
+    if len(lay.veins) > 1:
+        s4 = scipy.optimize.least_squares(f3, _restart_veins(lay, s.x), jac="2-point", method="trf", max_nfev=max_nfev)
+        nfev += s4.nfev
+        if s4.cost < s.cost:
+            s = s4
+    return s.x, nfev, target
 
 
 # ------------------------------------------------------------------ accuracy

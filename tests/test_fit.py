@@ -107,6 +107,28 @@ def test_segmentation_noise_costs_little_accuracy(side_fits):
     assert np.median(errs) <= 4.0
 
 
+def test_the_side_vein_restart_keeps_the_pose_and_the_midvein(side_fits):
+    from wiltfit.fit import _restart_veins
+
+    case, fit = side_fits[0]
+    lay = _compiled(case.model, 1, "levenberg-marquardt", 60).layout
+    y = _restart_veins(lay, fit.params)
+
+    def z_of(v):
+        _, _, coef, delta = lay.split(jnp.asarray(v))
+        return np.asarray(lay.z(coef, delta))
+
+    z0, z1 = z_of(fit.params), z_of(y)
+    n_pose = y.size - lay.n_coef - lay.n_joints
+    np.testing.assert_array_equal(y[:n_pose], fit.params[:n_pose])  # pose and base pixel
+    mid = lay.veins[0]
+    np.testing.assert_allclose(z1[mid], z0[mid], atol=1e-12)
+    assert len(lay.veins) > 1
+    for v in lay.veins[1:]:
+        np.testing.assert_allclose(z1[v[1:]], z0[v[0]], atol=1e-12)
+    assert not np.allclose(z1, z0)  # the fitted side veins did not wilt uniformly
+
+
 def test_a_silhouette_that_is_not_the_leaf_is_not_converged_and_has_finite_traits(side_fits):
     case = side_fits[0][0]
     H, W = case.mask.shape

@@ -366,7 +366,9 @@ class FitResult:
         Standard errors of ``t`` from the Jacobian at the solution.
     pose : dict
         ``azimuth_deg``, ``inclination_deg``, ``roll_deg``, ``scale`` and ``base_px`` (the leaf
-        base's pixel in each view).
+        base's pixel in each view). From a side view alone the inclination trades off against
+        the wilting of the first midvein joint (nearly the same shape): read the shape and the
+        traits rather than the inclination alone.
     pose_se : dict
         Standard errors of the pose entries (degrees, scale, px).
     residual_px : float

@@ -646,11 +646,11 @@ def fit_views(
 def _restart_veins(lay: _Layout, y) -> np.ndarray:
     """``y`` with every vein but the midvein wilting uniformly like the joint it branches from
     (the profile coefficients folded into the per-joint corrections): the start of stage 4."""
-    p, off, coef, delta = lay.split(jnp.asarray(np.asarray(y, dtype=float)))
-    z = np.asarray(lay.z(coef, delta)).copy()
+    p, off, coef, delta = lay.split(np.asarray(y, dtype=float))
+    z = lay.B @ coef + delta
     for v in lay.veins[1:]:
         z[v[1:]] = z[v[0]]
-    return lay.pack(*np.asarray(p), np.asarray(off), np.zeros(lay.n_coef), z)
+    return lay.pack(*p, off, np.zeros(lay.n_coef), z)
 
 
 def _rank(cand) -> tuple:

@@ -179,17 +179,13 @@ class NumpyResidual:
 def scipy_fit(model, comp, view: View, robust, max_nfev=60):
     lay = comp.layout
     target = ViewTarget.from_mask(view.mask, view.camera)
-    coef0 = np.zeros(lay.n_coef)
-    coef0[0] = -2.0
-    if lay.n_coef > 3:
-        coef0[3] = -2.0
     best = None
     nfev = 0
     # the same four stages as wiltfit.fit: starts, mirror image, everything, sharp refinement,
     # the sharp refinement again with the side veins restarted (the lower cost wins)
     f1 = NumpyResidual(model, comp, target, _STAGE1, robust)
     for az, inc in _start_poses([view], model, lay.symmetric):
-        y0 = lay.pack(az, inc, 0.0, 0.0, np.zeros((1, 2)), coef0, np.zeros(lay.n_joints))
+        y0 = lay.start(az, inc)
         s = scipy.optimize.least_squares(f1, y0, jac="2-point", method="trf", max_nfev=max_nfev)
         nfev += s.nfev
         if best is None or s.cost < best.cost:

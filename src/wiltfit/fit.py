@@ -133,6 +133,15 @@ class _Layout:
     def pack(self, az, inc, roll, log_scale, offsets, coef, delta) -> np.ndarray:
         return np.concatenate([[az, inc, roll, log_scale], np.ravel(offsets) / _OFF, coef, delta])
 
+    def start(self, az, inc) -> np.ndarray:
+        """Stage 1's start: azimuth and inclination (rad), no roll, the template's scale, the
+        base at each camera's anchor and a flat profile, t = sigmoid(-2) ~ 0.12 on every vein."""
+        coef = np.zeros(self.n_coef)
+        coef[0] = -2.0
+        if self.n_coef > 3:
+            coef[3] = -2.0
+        return self.pack(az, inc, 0.0, 0.0, np.zeros((self.n_views, 2)), coef, np.zeros(self.n_joints))
+
 
 def _mirror_symmetric(verts: np.ndarray, rest: np.ndarray, length: float) -> bool:
     """Whether the flat leaf (mesh vertices and joints) is its own mirror image in Y, as the
@@ -578,11 +587,7 @@ def fit_views(
     comp = _compiled(template, len(views), solver, max_steps)
     lay = comp.layout
     targets = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf) for v in views]
-    L = float(template.length_cm)
-    robust = []
-    for v in views:
-        s = float(v.camera.px_per_cm) if isinstance(v.camera, OrthographicCamera) else 50.0
-        robust.append(robust_px if robust_px is not None else 0.2 * L * s)
+    robust = _robust_px(views, template, robust_px)
     vw = np.ones(len(views))
     steps = 0
     y_ref = np.zeros(lay.n_params)
@@ -594,16 +599,12 @@ def fit_views(
         starts_r = _start_poses(views, template, lay.symmetric)
     else:
         starts_r = [(math.radians(a), math.radians(i)) for a, i in starts]
-    coef0 = np.zeros(lay.n_coef)
-    coef0[0] = -2.0
-    if lay.n_coef > 3:
-        coef0[3] = -2.0
     # stage 1: pose and profiles from a flat leaf, from each starting pose
     bk = [v.base_known for v in views]
     args1 = _args(targets, _STAGE1, y_ref, robust, vw, base_known=bk)
     best = None
     for az, inc in starts_r:
-        y0 = lay.pack(az, inc, 0.0, 0.0, np.zeros((len(views), 2)), coef0, np.zeros(lay.n_joints))
+        y0 = lay.start(az, inc)
         y, res, n, loss = _run(comp, y0, args1)
         steps += n
         if np.isfinite(loss) and (best is None or loss < best[1]):
@@ -651,6 +652,17 @@ def _restart_veins(lay: _Layout, y) -> np.ndarray:
     for v in lay.veins[1:]:
         z[v[1:]] = z[v[0]]
     return lay.pack(*p, off, np.zeros(lay.n_coef), z)
+
+
+def _robust_px(views, template, robust_px: float | None = None) -> list[float]:
+    """Scale of each view's robust coverage loss, px: ``robust_px``, or a fifth of the leaf's
+    length in that view's pixels (50 px/cm assumed for a pinhole camera)."""
+    L = float(template.length_cm)
+    out = []
+    for v in views:
+        s = float(v.camera.px_per_cm) if isinstance(v.camera, OrthographicCamera) else 50.0
+        out.append(robust_px if robust_px is not None else 0.2 * L * s)
+    return out
 
 
 def _rank(cand) -> tuple:
@@ -908,15 +920,10 @@ def fit_batch(
             raise WiltfitError("every case of a batch must have the same views")
     comp = _compiled(template, nv, solver, max_steps)
     lay = comp.layout
-    L = float(template.length_cm)
     targets = [[ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf) for v in c] for c in cases]
-    robust = [[0.2 * L * float(v.camera.px_per_cm) for v in c] for c in cases]
+    robust = [_robust_px(c, template) for c in cases]
     known = [[v.base_known for v in c] for c in cases]
     y_ref = np.zeros(lay.n_params)
-    coef0 = np.zeros(lay.n_coef)
-    coef0[0] = -2.0
-    if lay.n_coef > 3:
-        coef0[3] = -2.0
 
     def stacked(weights, ys, sharpness=1.0):
         argl, cols = [], []
@@ -937,7 +944,7 @@ def fit_batch(
     best = [None] * len(cases)
     steps = np.zeros(len(cases), dtype=int)
     for k in range(n_starts):
-        y0 = [lay.pack(*per_case_starts[i][k], 0.0, 0.0, np.zeros((nv, 2)), coef0, np.zeros(lay.n_joints)) for i in range(len(cases))]
+        y0 = [lay.start(*per_case_starts[i][k]) for i in range(len(cases))]
         args, cols = stacked(_STAGE1, y0)
         ys, res, n, loss = comp.solve_batch(jnp.asarray(np.stack(y0) * cols), args)
         ys = np.asarray(ys) / cols

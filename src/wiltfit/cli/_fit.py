@@ -268,12 +268,25 @@ def run(args: argparse.Namespace) -> int:
     if res.traits is None:
         raise WiltfitError("the fit produced no finite leaf shape; nothing written")
 
-    summary = res.as_dict()
+    summary = _summary(res, paths[0], args, px, base, template_desc, seconds)
+    out = Path(args.out)
+    write_outputs(out, res, photo, summary, target_mask=_target_mask(res, photo, base, args.view))
+    traits = res.traits
+    log.info(
+        "%s: IoU %.3f, tip drop %.2f cm, droop %.1f deg, projected area %.1f cm2 (%.0f s)",
+        out, res.iou, traits.tip_drop_cm, traits.droop_angle_deg, traits.projected_area_cm2, seconds,
+    )
+    return 0
+
+
+def _summary(res, photo_path, args, px, base, template_desc, seconds) -> dict:
+    """fit.json's content: the fit's own summary and how it was made."""
     from .. import __version__
 
+    summary = res.as_dict()
     summary.update(
         {
-            "photo": str(paths[0]),
+            "photo": str(photo_path),
             "view": args.view,
             "px_per_cm": px,
             "base_px_given": list(base) if base is not None else None,
@@ -283,15 +296,7 @@ def run(args: argparse.Namespace) -> int:
             "units": "cm, degrees; world +Z up, leaf base at the origin",
         }
     )
-
-    out = Path(args.out)
-    write_outputs(out, res, photo, summary, target_mask=_target_mask(res, photo, base, args.view))
-    traits = res.traits
-    log.info(
-        "%s: IoU %.3f, tip drop %.2f cm, droop %.1f deg, projected area %.1f cm2 (%.0f s)",
-        out, res.iou, traits.tip_drop_cm, traits.droop_angle_deg, traits.projected_area_cm2, seconds,
-    )
-    return 0
+    return summary
 
 
 #: Columns of traits.csv (units in the names).
@@ -323,7 +328,7 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
 
     from tqdm.auto import tqdm
 
-    from .. import __version__, _atomic
+    from .. import _atomic
     from .._errors import WiltfitError
     from ..fit import fit_photo
 
@@ -344,12 +349,7 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
                 row.update(tip_drop_cm=f"{tr.tip_drop_cm:.4f}", droop_angle_deg=f"{tr.droop_angle_deg:.3f}",
                            projected_area_cm2=f"{tr.projected_area_cm2:.4f}",
                            projected_area_ratio=f"{tr.projected_area_ratio:.4f}")
-                summary = res.as_dict()
-                summary.update({"photo": str(path), "view": args.view, "px_per_cm": px,
-                                "base_px_given": list(base) if base is not None else None,
-                                "template": template_desc, "fit_seconds": seconds,
-                                "wiltfit_version": __version__,
-                                "units": "cm, degrees; world +Z up, leaf base at the origin"})
+                summary = _summary(res, path, args, px, base, template_desc, seconds)
                 write_outputs(tmp / name, res, photo, summary,
                               target_mask=_target_mask(res, photo, base, args.view))
             else:

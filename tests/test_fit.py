@@ -1,8 +1,10 @@
-"""Fitting synthetic photos: accuracy on random cases, two views, bad photos, derivatives.
+"""Fitting synthetic photos: properties of the fit (t in range, derivatives, bad photos, the
+side-vein restart, batches and series), and accuracy on eq. (1) cases with nothing from the truth.
 
-The cases come from :func:`wiltfit.synth.make_case`; the solver only ever sees the silhouette,
-the photo's scale and the base pixel (what ``wiltfit fit --px-per-cm --base`` gives). Every fit
-with one template shares one compiled solver.
+The property fixtures fit the model that rendered the photo (what these tests are about is the
+fit's machinery, not its accuracy). The accuracy test builds its template from the rendered flat
+scan, with automatic base and tip, and the base pixel is never given. Accuracy on leaves wilted by
+another law, drawn by an independent generator, is in ``test_fit_independent.py``.
 """
 
 import jax.numpy as jnp
@@ -10,16 +12,14 @@ import numpy as np
 import pytest
 
 from wiltfit import WiltfitError, synth
-from wiltfit.fit import View, _args, _compiled, _STAGE2, fit_photo, fit_views
+from wiltfit.fit import View, fit_photo, fit_views
+from wiltfit.fit._fit import _layout, _restart_veins
+from wiltfit.fit._objective import STAGES, get_solver, make_args
 from wiltfit.residual import ViewTarget
 
-N_CASES = 20  # side views (~0.8 s each once compiled)
-N_TWO_VIEW = 10
-N_NOISY = 10  # fits of noisy masks (~0.7 s each once compiled)
-# Side views as phenotyping cabinets take them are high-resolution (the photos in
-# shared/photos are 1600x1341 px); the synthetic side views here are 400x320 px at >= 20 px/cm,
-# where the nearly edge-on silhouettes are 10-20 px thick (at 200x160 px they are 5-10 px and
-# the true leaf itself renders at IoU ~0.98 against its own mask).
+N_CASES = 4  # property fixtures (the accuracy sweeps live in benchmarks/)
+# Side views as phenotyping cabinets take them are high-resolution; 400x320 px at >= 20 px/cm,
+# where the nearly edge-on silhouettes are 10-20 px thick.
 SIDE = dict(image_size=(400, 320))
 
 
@@ -29,97 +29,43 @@ def side_case(seed, **kw):
     return case
 
 
-def bone_errors_deg(fit_joints, true_joints, joints_idx, parent, *, mirror_ok):
-    """Angles (deg) between fitted and true bones (world frame). A single side view cannot tell
-    a leaf from its mirror image in Y (it looks along Y), so there both are allowed."""
-    a = true_joints[joints_idx] - true_joints[parent[joints_idx]]
-    best = None
-    for M in ([np.diag([1.0, 1, 1]), np.diag([1.0, -1, 1])] if mirror_ok else [np.eye(3)]):
-        b = (fit_joints[joints_idx] - fit_joints[parent[joints_idx]]) @ M
-        c = np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
-        e = np.degrees(np.arccos(np.clip(c, -1, 1)))
-        if best is None or np.median(e) < np.median(best):
-            best = e
-    return best
-
-
 @pytest.fixture(scope="module")
 def side_fits():
     out = []
     for seed in range(N_CASES):
         case = side_case(seed)
-        fit = fit_photo(case.mask, template=case.model, px_per_cm=case.px_per_cm, base=tuple(case.base_px), view="side")
+        fit = fit_photo(case.mask, template=case.model, px_per_cm=case.px_per_cm, view="side")
         out.append((case, fit))
     return out
-
-
-def midvein_bones(model):
-    idx = model.skeleton.vein_joints(0)
-    return idx[1:]
-
-
-def test_side_view_recovers_the_midvein_from_a_flat_start(side_fits):
-    errs, ious, drops = [], [], []
-    for case, fit in side_fits:
-        m = case.model
-        tj = np.asarray(case.truth["joints_world"])
-        e = bone_errors_deg(fit.joints / fit.pose["scale"], tj, midvein_bones(m), np.asarray(m.parent), mirror_ok=True)
-        errs.append(np.median(e))
-        ious.append(fit.iou)
-        drops.append(abs(fit.traits.tip_drop_cm - case.truth["traits"]["tip_drop_cm"]) / m.length_cm)
-    print("midvein median bone error per case (deg):", np.round(errs, 2))
-    print("IoU per case:", np.round(ious, 3))
-    print("tip drop error / length:", np.round(drops, 3))
-    # The issue's targets: median <= 2 deg, tip drop within 3 % of the length, IoU >= 0.97.
-    # Measured at 400x320 px over the 20 cases: bone error median 0.7 deg, tip drop error
-    # median 0.1 % (worst 0.5 %), IoU 0.93-0.99, median 0.977.
-    assert np.median(errs) <= 2.0
-    assert np.median(drops) <= 0.03
-    assert np.median(ious) >= 0.97
 
 
 def test_fitted_t_stays_in_the_unit_interval_and_traits_are_finite(side_fits):
     for case, fit in side_fits:
         assert np.all((fit.t >= 0) & (fit.t <= 1))
-        assert np.all(np.isfinite(fit.t_se))
         d = fit.traits.as_dict()
         assert all(np.isfinite(v) for k, v in d.items() if k != "vein_droop_deg")
         assert fit.mesh.faces.shape == case.model.mesh.faces.shape
 
 
-def test_segmentation_noise_costs_little_accuracy(side_fits):
-    errs, flags = [], []
-    for case, _ in side_fits[:N_NOISY]:
-        noisy = side_case(int(case.truth["seed"]), noise=1.0)
-        fit = fit_photo(noisy.noisy_mask, template=noisy.model, px_per_cm=noisy.px_per_cm, base=tuple(noisy.base_px), view="side")
-        tj = np.asarray(noisy.truth["joints_world"])
-        e = bone_errors_deg(fit.joints / fit.pose["scale"], tj, midvein_bones(noisy.model), np.asarray(noisy.model.parent), mirror_ok=True)
-        errs.append(np.median(e))
-        flags.append(fit.converged)
-    print("noisy midvein median bone errors (deg):", np.round(errs, 2), "converged:", flags)
-    # a fit that went wrong says so: every fit off by more than 5 deg is not converged, and
-    # every fit that says it converged is within 5 deg
-    assert all((e > 5.0) == (not ok) for e, ok in zip(errs, flags))
-    # the issue's target: median <= 4 deg with 1 px of segmentation noise. Measured: 1.6, 1.9,
-    # 1.0, 21.3, 1.4, 16.6, 18.1, 1.5, 0.9, 7.2 deg (median 1.8). The four wrong ones are
-    # masks whose noise cut off the 1-2 px thin drooping tip: the fit curls the tip into
-    # what is left (their IoU 0.49-0.73 says so).
-    assert np.median(errs) <= 4.0
+def test_unknown_standard_errors_are_nan_and_null_in_json(side_fits):
+    import json
+
+    _, fit = side_fits[0]
+    assert np.isnan(fit.t_se[0])  # the root's t is unused: nothing determines it
+    d = fit.as_dict()
+    assert d["t_se"][0] is None
+    json.dumps(d, allow_nan=False)  # no NaN reaches JSON
+    assert np.all(np.isfinite(fit.t_se[1:]) | np.isnan(fit.t_se[1:]))
 
 
 def test_the_side_vein_restart_keeps_the_pose_and_the_midvein(side_fits):
     from wiltfit.fit import _restart_veins
 
     case, fit = side_fits[0]
-    lay = _compiled(case.model, 1, "levenberg-marquardt", 60).layout
+    lay = _layout(case.model, 1)
     y = _restart_veins(lay, fit.params)
-
-    def z_of(v):
-        _, _, coef, delta = lay.split(jnp.asarray(v))
-        return np.asarray(lay.z(coef, delta))
-
-    z0, z1 = z_of(fit.params), z_of(y)
-    n_pose = y.size - lay.n_coef - lay.n_joints
+    z0, z1 = lay.z_of(fit.params), lay.z_of(y)
+    n_pose = lay.coef_start
     np.testing.assert_array_equal(y[:n_pose], fit.params[:n_pose])  # pose and base pixel
     mid = lay.veins[0]
     np.testing.assert_allclose(z1[mid], z0[mid], atol=1e-12)
@@ -143,17 +89,19 @@ def test_a_silhouette_that_is_not_the_leaf_is_not_converged_and_has_finite_trait
 
 def test_the_fit_residual_jacobian_equals_finite_differences(side_fits):
     case, fit = side_fits[1]
-    comp = _compiled(case.model, 1, "levenberg-marquardt", 60)
+    sol = get_solver()
+    lay = _layout(case.model, 1)
     view = View.orthographic(case.mask, px_per_cm=case.px_per_cm, base=tuple(case.base_px))
     tg = ViewTarget.from_mask(view.mask, view.camera)
-    args = _args([tg], _STAGE2, np.zeros(comp.layout.n_params), [20.0], [1.0])
+    args = make_args(lay.arrays, [tg], STAGES["joints"], y_ref=np.zeros(lay.n_params), base_known=[True], robust_px=[20.0])
     y = jnp.asarray(fit.params)
-    J = np.asarray(comp.jac(y, args))
+    J = np.asarray(sol.jacobian(y, args))
     rng = np.random.default_rng(0)
     h = 1e-6
-    for c in rng.choice(y.shape[0], 8, replace=False):
+    used = np.flatnonzero(np.abs(J).sum(axis=0) > 0)  # padded parameters have no effect
+    for c in rng.choice(used, 8, replace=False):
         e = jnp.zeros_like(y).at[c].set(h)
-        fd = (np.asarray(comp.fn(y + e, args)) - np.asarray(comp.fn(y - e, args))) / (2 * h)
+        fd = (np.asarray(sol.residual(y + e, args)) - np.asarray(sol.residual(y - e, args))) / (2 * h)
         # rows whose nearest model point switched inside the step are rare; compare the rest
         ok = np.abs(fd - J[:, c]) <= 1e-4 + 1e-3 * np.abs(fd)
         assert ok.mean() >= 0.99, (c, ok.mean())
@@ -169,40 +117,6 @@ def test_bad_fit_input_raises_naming_the_parameter(side_fits):
         fit_photo(np.zeros_like(case.mask), template=case.model, px_per_cm=10.0)
     with pytest.raises(WiltfitError, match="base"):
         fit_photo(case.mask, template=case.model, px_per_cm=10.0, base=(1.0, 2.0, 3.0))
-
-
-@pytest.fixture(scope="module")
-def two_view_fits(side_fits):
-    out = []
-    for case, side_fit in side_fits[:N_TWO_VIEW]:
-        seed = int(case.truth["seed"])
-        top = synth.make_case(seed, view="top", px_per_cm=case.px_per_cm, **SIDE)
-        views = [
-            View.orthographic(case.mask, px_per_cm=case.px_per_cm, view="side", base=tuple(case.base_px)),
-            View.orthographic(top.mask, px_per_cm=top.px_per_cm, view="top", base=tuple(top.base_px)),
-        ]
-        out.append((case, side_fit, fit_views(views, case.model)))
-    return out
-
-
-def test_side_and_top_views_recover_every_bone_and_resolve_the_side_view_ambiguity(two_view_fits):
-    one, two = [], []
-    for case, side_fit, both in two_view_fits:
-        m = case.model
-        tj = np.asarray(case.truth["joints_world"])
-        bones = np.arange(1, m.n_joints)
-        parent = np.asarray(m.parent)
-        # no mirror allowed: which side of the camera the leaf turns to is part of the answer
-        one.append(np.median(bone_errors_deg(side_fit.joints / side_fit.pose["scale"], tj, bones, parent, mirror_ok=False)))
-        two.append(np.median(bone_errors_deg(both.joints / both.pose["scale"], tj, bones, parent, mirror_ok=False)))
-        assert both.iou > 0.8
-    print("all-bone median errors, side only:", np.round(one, 2), "side + top:", np.round(two, 2))
-    # the issue's target: median <= 2 deg over all joints, secondaries included (measured over
-    # the 10 cases: 0.37 deg, every case <= 1.8 deg); a single side view leaves some cases
-    # ambiguous (its mirror image, or a leaf turned the other way: 36 deg on seed 0)
-    assert np.median(two) <= 2.0
-    assert np.max(two) <= 4.0
-    assert np.mean(two) < np.mean(one)
 
 
 def test_a_time_series_follows_the_wilting_with_warm_starts():
@@ -230,25 +144,55 @@ def test_a_vmapped_batch_fits_like_one_leaf_at_a_time(side_fits):
         assert b.traits.tip_drop_cm == pytest.approx(single.traits.tip_drop_cm, abs=0.03 * case.model.length_cm)
 
 
-@pytest.mark.parametrize("seed", [0, 3])
-def test_a_template_made_from_the_scan_fits_the_photo(seed):
-    """The template is the leaf's own flat scan (outline, venation and mesh of its own), not
-    the model that rendered the photo: the fit cannot reproduce the photo exactly (IoU
-    0.8-0.92 from the mask), but the traits come out right."""
+def test_padding_to_the_size_bucket_does_not_change_the_residual(side_fits):
+    """One compiled solver serves every template of a bucket: the padded template's residual
+    (placeholder joints, vertices, faces, points) equals the unpadded one's."""
+    from wiltfit.fit._template import Layout
+
+    case, fit = side_fits[2]
+    view = View.orthographic(case.mask, px_per_cm=case.px_per_cm, base=tuple(case.base_px))
+    tg = ViewTarget.from_mask(view.mask, view.camera)
+    padded, bare = Layout(case.model, 1), Layout(case.model, 1, pad=False)
+    assert padded.n_params > bare.n_params
+    p, off, coef, delta = padded.split(fit.params)
+    y_bare = bare.pack(*p, off, coef[: bare.n_coef], delta[: bare.n_joints])
+    sol = get_solver()
+    for stage in ("joints", "refine"):
+        kw = dict(base_known=[False], robust_px=[50.0])
+        a_p = make_args(padded.arrays, [tg], STAGES[stage], y_ref=np.zeros(padded.n_params), **kw)
+        a_b = make_args(bare.arrays, [tg], STAGES[stage], y_ref=np.zeros(bare.n_params), **kw)
+        c_p = float(np.sum(np.asarray(sol.residual(jnp.asarray(fit.params), a_p)) ** 2))
+        c_b = float(np.sum(np.asarray(sol.residual(jnp.asarray(y_bare), a_b)) ** 2))
+        assert c_p == pytest.approx(c_b, rel=1e-9, abs=1e-12)
+
+
+#: Seeds 100-105 of wiltfit.synth, never looked at while the fit was developed (seeds 0-9 were).
+HELD_OUT = [100, 101, 102, 103, 104, 105]
+
+
+@pytest.fixture(scope="module")
+def scan_template_fits():
+    """eq. (1) cases fitted with a template rebuilt from the rendered flat scan (automatic base
+    and tip) and the base pixel estimated: nothing from the truth reaches the solver."""
     from wiltfit import LeafModel
 
-    case = side_case(seed)
-    tpl = LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm, base=tuple(case.scan_base_px), tip=tuple(case.scan_tip_px))
-    L = case.model.length_cm
-    truth = case.truth["traits"]
-    from_mask = fit_photo(case.mask, template=tpl, px_per_cm=case.px_per_cm, base=tuple(case.base_px))
-    from_photo = fit_photo(case.photo, template=tpl, px_per_cm=case.px_per_cm, base=tuple(case.base_px))
-    print("scan template: tip drop truth", round(truth["tip_drop_cm"], 2), "fit (mask)", round(from_mask.traits.tip_drop_cm, 2),
-          "fit (photo, segmented)", round(from_photo.traits.tip_drop_cm, 2), "IoU", round(from_mask.iou, 3), round(from_photo.iou, 3))
-    # (IoU 0.92 for seed 0; 0.80, at the convergence threshold, for seed 3)
-    assert from_mask.iou >= 0.75
-    assert abs(from_mask.traits.tip_drop_cm - truth["tip_drop_cm"]) <= 0.03 * L
-    assert abs(from_mask.traits.droop_angle_deg - truth["droop_angle_deg"]) <= 4.0
-    # from the segmented photo (measured: seed 0 IoU 0.89, tip drop off by 0.1 cm; seed 3
-    # IoU 0.66, not converged, tip drop off by 0.29 cm of 10)
-    assert abs(from_photo.traits.tip_drop_cm - truth["tip_drop_cm"]) <= 0.05 * L
+    out = []
+    for seed in HELD_OUT:
+        case = synth.make_case(seed, view="side", image_size=(640, 480), scan_px_per_cm=30.0)
+        tpl = LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+        out.append((case, fit_photo(case.mask, template=tpl, px_per_cm=case.px_per_cm, view="side")))
+    return out
+
+
+def test_eq1_cases_fitted_with_a_scan_template_and_no_base_get_the_traits(scan_template_fits):
+    droop, drop, ok = [], [], []
+    for case, fit in scan_template_fits:
+        tr = case.truth["traits"]
+        droop.append(abs(fit.traits.droop_angle_deg - tr["droop_angle_deg"]))
+        drop.append(abs(fit.traits.tip_drop_cm - tr["tip_drop_cm"]) / case.truth["length_cm"])
+        ok.append(fit.converged)
+    print("droop error (deg):", np.round(droop, 2), "tip drop error / L:", np.round(drop, 3), "converged:", ok)
+    # fixed before these seeds were run (from seeds 0-5: errors 0.9-2.9 deg, 1-5 % of L)
+    assert np.median(droop) <= 3.0
+    assert np.max(droop) <= 8.0
+    assert np.median(drop) <= 0.04

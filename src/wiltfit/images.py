@@ -188,3 +188,38 @@ def check_pixel(p, name: str, shape: tuple[int, int], *, what: str = "image", in
     if not inside:
         raise WiltfitError(f"{name} ({u:g}, {v:g}) lies outside the {w}x{h} {what}")
     return a
+
+
+def check_positive(x, name: str) -> float:
+    """``x`` as a positive finite float, else a :class:`WiltfitError` naming ``name``."""
+    try:
+        f = float(x)
+    except (TypeError, ValueError):
+        raise WiltfitError(f"{name} must be a positive number; got {x!r}") from None
+    if not np.isfinite(f) or f <= 0:
+        raise WiltfitError(f"{name} must be a positive number; got {x!r}")
+    return f
+
+
+def check_mask(mask, name: str = "mask", *, min_pixels: int = 1, min_size: int = 1) -> np.ndarray:
+    """Validate a silhouette: an ``(H, W)`` bool array of at least ``min_size`` px a side with
+    at least ``min_pixels`` pixels on. Checked in that order (ndim, shape, dtype, content).
+
+    Raises
+    ------
+    WiltfitError
+        Naming ``name`` and what it got.
+    """
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise WiltfitError(f"{name} must have shape (H, W); got ndim {m.ndim}")
+    if m.shape[0] < min_size or m.shape[1] < min_size:
+        raise WiltfitError(f"{name} must be at least {min_size}x{min_size} px; got {m.shape}")
+    if m.dtype != bool:
+        raise WiltfitError(f"{name} must be a bool array; got dtype {m.dtype}")
+    n = int(m.sum())
+    if n < min_pixels:
+        if n == 0:
+            raise WiltfitError(f"{name} is empty: no leaf was found")
+        raise WiltfitError(f"{name} must contain a silhouette (>= {min_pixels} px); it has {n}")
+    return m

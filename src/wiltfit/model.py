@@ -361,6 +361,14 @@ class LeafModel:
         v = np.asarray(self.deform_vertices(t, down=down), dtype=float)
         return self._trimesh(v)
 
+    def mesh_with_vertices(self, vertices: Float[ArrayLike, "V 3"]):
+        """The template's mesh with other vertex positions (cm): a new ``trimesh.Trimesh``
+        with the same faces, UVs and texture (e.g. a fitted leaf in the world frame)."""
+        v = np.asarray(vertices, dtype=float)
+        if v.shape != self.vertices.shape:
+            raise WiltfitError(f"vertices must have shape {self.vertices.shape}; got {v.shape}")
+        return self._trimesh(v)
+
     def _trimesh(self, vertices: np.ndarray):
         import trimesh
         from trimesh.visual import TextureVisuals

@@ -25,7 +25,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from ._errors import WiltfitError
 from .camera import OrthographicCamera, PinholeCamera
 
-__all__ = ["ViewTarget", "signed_distance", "silhouette_residual", "sample_sdf", "DEFAULTS"]
+__all__ = ["ViewTarget", "signed_distance", "silhouette_residual", "sample_sdf", "triangle_distance", "DEFAULTS"]
 
 #: Sizes of a :class:`ViewTarget` (fixed, so that one compiled residual serves every photo).
 DEFAULTS = dict(grid=160, n_boundary=160, n_interior=96)
@@ -77,7 +77,8 @@ class ViewTarget(eqx.Module):
     camera : OrthographicCamera or PinholeCamera
         The photo's camera; its anchor is the first guess of the leaf base's pixel.
     shape : tuple of int
-        ``(H, W)`` of the photo (static).
+        ``(H, W)`` of the photo (a leaf, not static: photos of any size share one compiled
+        residual).
     """
 
     sdf: Float[Array, "G G"]
@@ -86,7 +87,7 @@ class ViewTarget(eqx.Module):
     samples: Float[Array, "K 2"]
     weights: Float[Array, " K"]
     camera: OrthographicCamera | PinholeCamera
-    shape: tuple[int, int] = eqx.field(static=True)
+    shape: tuple[int, int]
 
     @classmethod
     def from_mask(
@@ -188,20 +189,42 @@ def _cauchy(r, c):
     return c * jnp.sqrt(jnp.log1p((r / c) ** 2))
 
 
-def _triangle_distance(samples, tri):
-    """Signed distance-like measure of samples to a triangle (px): the largest distance beyond
-    one of its three edge lines; negative inside (exact there), an underestimate outside."""
+def triangle_distance(samples, tri):
+    """Signed distance (px) of points to triangles: the distance to the triangle's boundary,
+    negative inside. Exact on both sides (outside it is the distance to the nearest edge
+    segment, so a point beyond a thin triangle's corner is as far as it looks); a degenerate
+    triangle (zero area) has no inside and is the distance to its segments.
+
+    ``samples`` (..., 2) and ``tri`` (..., 3, 2) broadcast against each other. Pure JAX.
+    """
     a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
     area = (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
     sgn = jnp.where(area >= 0, 1.0, -1.0)
 
-    def edge(p, q):
+    def seg(p, q):
         e = q - p
-        ln = jnp.sqrt(jnp.sum(e * e, axis=-1) + 1e-12)
-        cr = e[..., 0] * (samples[..., 1] - p[..., 1]) - e[..., 1] * (samples[..., 0] - p[..., 0])
-        return -sgn * cr / ln
+        w = samples - p
+        ee = jnp.sum(e * e, axis=-1)
+        s = jnp.clip(jnp.sum(w * e, axis=-1) / jnp.maximum(ee, 1e-12), 0.0, 1.0)
+        r = w - s[..., None] * e
+        dist = jnp.sqrt(jnp.sum(r * r, axis=-1) + 1e-12)
+        side = sgn * (e[..., 0] * w[..., 1] - e[..., 1] * w[..., 0])  # > 0 on the inner side
+        return dist, side
 
-    return jnp.maximum(jnp.maximum(edge(a, b), edge(b, c)), edge(c, a))
+    d1, s1 = seg(a, b)
+    d2, s2 = seg(b, c)
+    d3, s3 = seg(c, a)
+    d = jnp.minimum(jnp.minimum(d1, d2), d3)
+    inside = (s1 > 0) & (s2 > 0) & (s3 > 0) & (jnp.abs(area) > 1e-9)
+    return jnp.where(inside, -d, d)
+
+
+def _near_faces(samples, vertices, vertex_faces, k: int):
+    """``(K, k m)`` candidate faces of each sample: those around its ``k`` nearest vertices."""
+    s32, v32 = samples.astype(jnp.float32), vertices.astype(jnp.float32)  # a search: single precision
+    d2 = jnp.sum((s32[:, None, :] - v32[None, :, :]) ** 2, axis=-1)  # (K, V)
+    _, near = jax.lax.top_k(-d2, k)  # (K, k)
+    return vertex_faces[near].reshape(samples.shape[0], -1)
 
 
 def silhouette_residual(
@@ -215,6 +238,10 @@ def silhouette_residual(
     robust_px: Float[ArrayLike, ""] = 40.0,
     floor_px: float = 1.0,
     margin_px: float = 0.0,
+    face_valid=None,
+    point_weights=None,
+    vertex_faces=None,
+    n_near_vertices: int = 4,
 ) -> Float[Array, " r"]:
     """Residual vector (px) between a projected mesh (or point set) and one silhouette.
 
@@ -251,20 +278,41 @@ def silhouette_residual(
         Without ``faces``: point distances below about this count as covered, px.
     margin_px : float
         Points up to about this far outside count as on the edge, px.
+    face_valid : (F,) bool, optional
+        Which of ``faces`` are real (padded templates carry placeholder faces).
+    point_weights : (n,) float, optional
+        Weights of the inside-term points (vertices, then centroids), summing to 1; default
+        ``1/n`` each. Zero for placeholders.
+    vertex_faces : (V, m) int, optional
+        The faces around each vertex (padded with an invalid face). When given, each silhouette
+        sample is measured against the faces around its ``n_near_vertices`` nearest vertices
+        only, instead of against every face: the same nearest face in practice, at a fraction
+        of the cost.
     """
-    pts = pixels if points is None else pixels[np.asarray(points)]
+    pts = pixels if points is None else pixels[jnp.asarray(points)]
     if centroids is not None:
-        pts = jnp.concatenate([pts, jnp.mean(pixels[np.asarray(centroids)], axis=1)])
+        pts = jnp.concatenate([pts, jnp.mean(pixels[jnp.asarray(centroids)], axis=1)])
     n = pts.shape[0]
     sd = sample_sdf(target, pts)
     # pixel-centre sdf is +-0.5 px at the rim: a point up to half a pixel out is on the edge
-    r_in = jax.nn.softplus(sharpness * (sd - margin_px)) / sharpness / jnp.sqrt(float(n))
+    pw = jnp.full((n,), 1.0 / n) if point_weights is None else jnp.asarray(point_weights)
+    r_in = jax.nn.softplus(sharpness * (sd - margin_px)) / sharpness * jnp.sqrt(pw)
     S = target.samples
     if faces is not None:
-        tri = pixels[np.asarray(faces)]  # (F, 3, 2)
-        dist = _triangle_distance(S[:, None, :], jax.lax.stop_gradient(tri)[None])  # (K, F)
-        k = jnp.argmin(dist, axis=1)
-        d = _triangle_distance(S, tri[k])
+        faces = jnp.asarray(faces)
+        tri = pixels[faces]  # (F, 3, 2)
+        tri_ng = jax.lax.stop_gradient(tri)
+        if vertex_faces is None:
+            cand = jnp.broadcast_to(jnp.arange(faces.shape[0]), (S.shape[0], faces.shape[0]))
+        else:
+            # the faces around each sample's few nearest vertices: a triangle that covers a
+            # sample, or is nearest to it, has a vertex among them (one edge length away)
+            cand = _near_faces(S, jax.lax.stop_gradient(pixels), jnp.asarray(vertex_faces), n_near_vertices)
+        dist = triangle_distance(S[:, None, :].astype(jnp.float32), tri_ng[cand].astype(jnp.float32))  # (K, c)
+        if face_valid is not None:
+            dist = jnp.where(jnp.asarray(face_valid)[cand], dist, jnp.inf)
+        k = jnp.take_along_axis(cand, jnp.argmin(dist, axis=1)[:, None], axis=1)[:, 0]
+        d = triangle_distance(S, tri[k])
     else:
         p_ng = jax.lax.stop_gradient(pts)
         d2 = jnp.sum((S[:, None, :] - p_ng[None, :, :]) ** 2, axis=-1)

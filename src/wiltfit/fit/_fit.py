@@ -1,0 +1,484 @@
+"""The stage driver and the entry points: one view, several views, a time series, a batch.
+
+Every fit runs the same stages (:data:`wiltfit.fit._objective.STAGES`) on a batch of
+``N_TRACKS`` candidate starts at once (``vmap``), so one compiled solve serves every stage,
+every leaf of a size bucket and every entry point:
+
+0. many starting poses and wilting profiles guessed from the silhouettes
+   (:mod:`wiltfit.fit._starts`) are scored by the first stage's cost in one call, and the best
+   ``N_TRACKS``, kept apart in base, mirror image and turn, go on;
+1. pose and profiles (``"profile"``);
+2. everything, weakly regularised (``"joints"``);
+3. a sharper residual, weaker priors (``"refine"``);
+4. stage 3 once more with every side vein restarted from the joint it branches from (a side
+   vein's tip caught wilted inside the silhouette, where nothing pulls it back, is freed); per
+   track the lower cost wins.
+
+The track with the lowest final cost is the fit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Bool
+
+from .._errors import WiltfitError
+from ..camera import OrthographicCamera, PinholeCamera, leaf_rotation, side_camera, top_camera
+from ..residual import ViewTarget
+from ._objective import OUTCOMES, STAGES, get_solver, make_args, stack
+from ._result import FitResult, fit_quality, iou, render_mask
+from ._starts import candidates, centreline, pick_diverse
+from ._template import N_POSE, OFFSET_PX, Layout
+
+__all__ = ["View", "fit_views", "fit_photo", "fit_series", "fit_batch", "guess_base", "N_TRACKS"]
+
+#: Candidate starts carried through every stage (the batch size of the one compiled solve).
+N_TRACKS = 4
+#: Candidates scored per call in stage 0 (a fixed size: one compiled scoring program).
+SCORE_CHUNK = 64
+#: Silhouette samples of stage 0's scoring (fewer than the solver's: it only ranks starts).
+SCORE_SAMPLES = dict(n_boundary=64, n_interior=32)
+
+
+@dataclass(frozen=True, eq=False)
+class View:
+    """One photo's silhouette and camera.
+
+    Attributes
+    ----------
+    mask : (H, W) bool
+        The leaf's silhouette.
+    camera : OrthographicCamera or PinholeCamera
+        Its camera; an orthographic camera's anchor is (a guess of) the leaf base's pixel.
+    sdf : (H, W) float, optional
+        Signed distance of ``mask``, px, negative inside (computed when absent).
+    base_known : bool
+        Whether the anchor is a base pixel the user gave (a hint the fit stays near), or a
+        guess from the silhouette (the fit tries other bases too).
+    """
+
+    mask: Bool[np.ndarray, "H W"]
+    camera: OrthographicCamera | PinholeCamera
+    sdf: np.ndarray | None = None
+    base_known: bool = True
+
+    @classmethod
+    def orthographic(cls, mask, *, px_per_cm: float, view: str = "side", base=None, sdf=None) -> "View":
+        """A side or top view with a scale (px/cm) and, optionally, the base pixel."""
+        from ..images import check_mask
+
+        m = check_mask(mask, "mask", min_pixels=10)
+        if view not in ("side", "top"):
+            raise WiltfitError(f"view must be 'side' or 'top'; got {view!r}")
+        known = base is not None
+        b = guess_base(m, view) if base is None else np.asarray(base, dtype=float)
+        make = side_camera if view == "side" else top_camera
+        return cls(m, make(px_per_cm, b), sdf, known)
+
+    @property
+    def view(self) -> str:
+        return self.camera.view if isinstance(self.camera, OrthographicCamera) else "pinhole"
+
+
+def guess_base(mask: Bool[np.ndarray, "H W"], view: str = "side") -> np.ndarray:
+    """A first guess of the leaf base's pixel: the end of the silhouette's centreline nearer
+    the image's left (leaves are photographed tip to the right, +X). Only a first guess: the
+    fit tries both ends of the centreline and the silhouette's far ends."""
+    a, b, _ = centreline(mask)
+    return a if a[0] <= b[0] else b
+
+
+# ----------------------------------------------------------------------------- the driver
+@dataclass
+class _Case:
+    """One leaf to fit: its views, template and what the fit knows beforehand."""
+
+    views: list
+    template: Any
+    warm: FitResult | None = None
+    temporal_weight: float = 0.0
+    starts: Sequence | None = None
+    robust_px: float | None = None
+
+
+def _robust_px(views, template, robust_px: float | None = None) -> list[float]:
+    """Scale of each view's robust coverage loss, px: ``robust_px``, or half the leaf's length
+    in that view's pixels (50 px/cm assumed for a pinhole camera): only a stem or a neighbour
+    much farther away than the leaf is long is discounted."""
+    L = float(template.length_cm)
+    out = []
+    for v in views:
+        s = float(v.camera.px_per_cm) if isinstance(v.camera, OrthographicCamera) else 50.0
+        out.append(robust_px if robust_px is not None else 0.5 * L * s)
+    return out
+
+
+def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
+    views, template = case.views, case.template
+    sol = get_solver(solver, max_steps)
+    lay = _layout(template, len(views))
+    targets = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf) for v in views]
+    robust = _robust_px(views, template, case.robust_px)
+    known = [v.base_known for v in views]
+    y_ref = np.zeros(lay.n_params)
+    if case.warm is not None:
+        if case.warm.params is None or np.shape(case.warm.params) != (lay.n_params,):
+            raise WiltfitError("warm_start must be a FitResult of the same template and number of views")
+        y_ref = np.asarray(case.warm.params, dtype=float)
+
+    def args_for(stage):
+        return make_args(lay.arrays, targets, stage, y_ref=y_ref, base_known=known, robust_px=robust)
+
+    steps = 0
+    # stage 0: score many starts, keep N_TRACKS
+    anchors = [np.asarray(v.camera.anchor, dtype=float) if isinstance(v.camera, OrthographicCamera) else np.zeros(2) for v in views]
+    Y, keys = candidates(views, lay, template, anchors=anchors, starts=case.starts)
+    a1 = args_for(STAGES["profile"])
+    coarse = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf, **SCORE_SAMPLES) for v in views]
+    a0 = make_args(lay.arrays, coarse, STAGES["profile"], y_ref=y_ref, base_known=known, robust_px=robust)
+    losses = _score(sol, Y, a0)
+    pick = pick_diverse(losses, keys, N_TRACKS)
+    Y0 = [Y[i] for i in pick]
+    if case.warm is not None:
+        Y0[-1] = y_ref  # a time series also goes on from the previous frame
+    while len(Y0) < N_TRACKS:
+        Y0.append(Y0[0])
+    Y0 = np.array(Y0)
+    # stage 1 on every track; stages 2-4 go on from the best
+    stage2 = STAGES["joints"].replace(ref=case.temporal_weight if case.warm is not None else 0.0)
+    stage3 = STAGES["refine"].replace(ref=stage2.ref)
+    Ys, codes, n, loss = _solve(sol, Y0, a1)
+    steps += int(n.sum())
+    froms = [int(np.argmin(np.where(np.isfinite(loss), loss, np.inf)))]
+    finals = []
+    a3 = args_for(stage3)
+    for i in froms:
+        y = Ys[i : i + 1]
+        y, code, n2, l2 = _solve(sol, y, args_for(stage2))
+        y, code, n3, l3 = _solve(sol, y, a3)
+        steps += int(n2.sum() + n3.sum())
+        cand = (float(l3[0]), y[0], int(code[0]))
+        # stage 4: the side veins restarted; the lower cost wins
+        if len(lay.veins) > 1:
+            y4, code4, n4, l4 = _solve(sol, _restart_veins(lay, y[0])[None], a3)
+            steps += int(n4.sum())
+            if np.isfinite(l4[0]) and not (np.isfinite(cand[0]) and cand[0] <= l4[0]):
+                cand = (float(l4[0]), y4[0], int(code4[0]))
+        finals.append(cand)
+    finals.sort(key=lambda c: c[0] if np.isfinite(c[0]) else np.inf)
+    _, y_best, code_best = finals[0]
+    return _finish(sol, lay, template, views, targets, y_best, code_best, steps, a3)
+
+
+def _score(sol, Y: np.ndarray, args) -> np.ndarray:
+    """Stage-1 cost of every candidate, ``SCORE_CHUNK`` at a time."""
+    out = []
+    for i in range(0, len(Y), SCORE_CHUNK):
+        chunk = Y[i : i + SCORE_CHUNK]
+        pad = SCORE_CHUNK - len(chunk)
+        if pad:
+            chunk = np.concatenate([chunk, np.repeat(chunk[:1], pad, axis=0)])
+        batched = stack([args] * SCORE_CHUNK)
+        out.append(np.asarray(sol.loss(jnp.asarray(chunk), batched))[: SCORE_CHUNK - pad])
+    return np.concatenate(out)
+
+
+def _solve(sol, Y0: np.ndarray, args):
+    """One stage on every track; tracks out of steps go on once more (the lower cost wins)."""
+    batched = stack([args] * len(Y0))
+    y, code, n, loss = (np.asarray(x) for x in sol.solve(jnp.asarray(Y0), batched))
+    n = n.astype(int)
+    if np.any(code == 1):
+        y2, code2, n2, loss2 = (np.asarray(x) for x in sol.solve(jnp.asarray(y), batched))
+        redo = (code == 1) & np.isfinite(loss2) & (loss2 <= loss)
+        y = np.where(redo[:, None], y2, y)
+        code = np.where(redo, code2, code)
+        loss = np.where(redo, loss2, loss)
+        n = n + np.where(code == 1, n2, 0).astype(int)
+    return y, code, n, loss
+
+
+def _restart_veins(lay: Layout, y) -> np.ndarray:
+    """``y`` with every vein but the midvein wilting uniformly like the joint it branches from
+    (the profile folded into the per-joint corrections): the start of stage 4."""
+    z = lay.z_of(y)
+    return lay.with_z(y, z[np.asarray(lay.arrays.restart_from)])
+
+
+_LAYOUTS: dict = {}
+
+
+def _layout(template, n_views: int) -> Layout:
+    """The template's :class:`Layout` (built once per template and number of views)."""
+    import weakref
+
+    key = (id(template), n_views)
+    ent = _LAYOUTS.get(key)
+    if ent is not None and ent[0]() is template:
+        return ent[1]
+    lay = Layout(template, n_views)
+    try:
+        ref = weakref.ref(template)
+    except TypeError:  # not weak-referenceable: keep it alive with its layout
+        ref = (lambda t: (lambda: t))(template)
+    _LAYOUTS[key] = (ref, lay)
+    return lay
+
+
+def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args) -> FitResult:
+    y = np.asarray(y, dtype=float)
+    messages = []
+    finite = bool(np.all(np.isfinite(y)))
+    if not finite:
+        messages.append("the solver produced non-finite parameters")
+        y = np.where(np.isfinite(y), y, 0.0)
+    nv = len(views)
+    world_v, off, t, world_j = (np.asarray(x) for x in sol.world(jnp.asarray(y), args.tpl, nv))
+    nV, nJ = len(template.mesh.vertices), template.n_joints
+    world_v, t, world_j = world_v[:nV], t[:nJ], world_j[:nJ]
+    p = y[:N_POSE]
+    scale = float(np.exp(p[3]))
+    faces = np.asarray(template.mesh.faces)
+    masks, ious, pixels, bases, quality = [], [], [], [], []
+    for k, v in enumerate(views):
+        px = np.asarray(v.camera.project(jnp.asarray(world_v))) + off[k]
+        pixels.append(px)
+        m = render_mask(px, faces, v.mask.shape)
+        masks.append(m)
+        ious.append(iou(m, v.mask))
+        quality.append(fit_quality(m, v.mask))
+        bases.append((np.asarray(v.camera.project(jnp.zeros((1, 3))))[0] + off[k]).tolist())
+    r = np.asarray(sol.residual(jnp.asarray(y), args))
+    t_se, pose_se = _standard_errors(sol, lay, y, args, r, nJ, scale)
+    poseinfo = dict(
+        azimuth_deg=math.degrees(p[0]), inclination_deg=math.degrees(p[1]), roll_deg=math.degrees(p[2]),
+        scale=scale, base_px=bases,
+    )
+    n_sil = sum(tg.n_samples for tg in targets) + args.tpl.inside_w.shape[0] * nv
+    rms = float(np.sqrt(np.sum(r[:n_sil] ** 2)))  # residual rows are pre-normalised to a mean
+    traits = None
+    if np.all(np.isfinite(world_v)):
+        from ..traits import leaf_traits
+
+        traits = leaf_traits(world_v, template, joints=world_j)
+    else:
+        messages.append("the fitted shape is not finite")
+    for k, q in enumerate(quality):
+        if not q["boundary_px"] <= q["tolerance_px"]:
+            name = views[k].view
+            messages.append(
+                f"the fitted outline is {q['boundary_px']:.1f} px from the {name} silhouette's "
+                f"(tolerance {q['tolerance_px']:.1f} px for a silhouette {q['thickness_px']:.0f} px thick): "
+                "the silhouette may not be this leaf, or the scale is wrong"
+            )
+    result = OUTCOMES[int(code)]
+    if code != 0:
+        messages.append(f"the solver stopped: {result}")
+    converged = (
+        finite and traits is not None and code == 0 and all(q["boundary_px"] <= q["tolerance_px"] for q in quality)
+    )
+    mesh = template.mesh_with_vertices(world_v)
+    return FitResult(
+        t=t, t_se=t_se, pose=poseinfo, pose_se=pose_se, residual_px=rms, iou=min(ious), iou_per_view=ious,
+        quality=quality, converged=bool(converged), result=result, message="; ".join(messages), steps=int(steps),
+        vertices=world_v, joints=world_j, mesh=mesh, traits=traits, masks=masks,
+        target_masks=[v.mask for v in views], params=y, pixels=pixels,
+    )
+
+
+def _standard_errors(sol, lay: Layout, y, args, r, n_joints: int, scale: float):
+    """Gauss-Newton standard errors from the Jacobian at the solution; NaN for what the
+    residual does not determine (a column of zeros, or a singular normal matrix)."""
+    J = np.asarray(sol.jacobian(jnp.asarray(y), args))
+    m_res, n_par = J.shape
+    dof = max(m_res - n_par, 1)
+    s2 = float(r @ r) / dof
+    A = J.T @ J
+    nan = np.full(n_joints, np.nan)
+    if not np.all(np.isfinite(A)):
+        return nan, {}
+    ev, U = np.linalg.eigh(A)
+    tol = max(float(ev.max()), 1e-300) * 1e-10
+    ok = ev > tol
+    cov = s2 * (U[:, ok] / ev[ok]) @ U[:, ok].T
+    null = U[:, ~ok]
+    undetermined = np.any(np.abs(null) > 1e-3, axis=1) if null.size else np.zeros(n_par, dtype=bool)
+    sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+    sd = np.where(undetermined, np.nan, sd)
+    # t = sigmoid(basis @ coef + delta): d t / d y by the chain rule
+    z = lay.z_of(y)
+    tz = 1 / (1 + np.exp(-z))
+    dt_dz = tz * (1 - tz)
+    c0 = lay.coef_start
+    Jt = np.zeros((z.size, n_par))
+    Jt[:, c0 : c0 + lay.n_coef] = lay.basis * dt_dz[:, None]
+    Jt[:, c0 + lay.n_coef :] = np.diag(dt_dz)
+    t_var = np.einsum("ip,pq,iq->i", Jt, cov, Jt)
+    used = np.abs(Jt) > 0
+    t_und = (used & undetermined[None, :]).any(axis=1)
+    t_se = np.where(t_und, np.nan, np.sqrt(np.clip(t_var, 0, None)))[:n_joints]
+    t_se[0] = np.nan  # the root's t is unused
+    pose_se = dict(
+        azimuth_deg=math.degrees(sd[0]), inclination_deg=math.degrees(sd[1]), roll_deg=math.degrees(sd[2]),
+        scale=scale * sd[3], base_px=(sd[N_POSE:c0].reshape(-1, 2) * OFFSET_PX).tolist(),
+    )
+    return t_se, pose_se
+
+
+# ----------------------------------------------------------------------------- entry points
+def _check_views(views) -> list:
+    views = list(views)
+    if not views:
+        raise WiltfitError("views must contain at least one view")
+    for v in views:
+        if not isinstance(v, View):
+            raise WiltfitError(f"views must be View objects; got {type(v).__name__}")
+    return views
+
+
+def fit_views(
+    views: Sequence[View],
+    template,
+    *,
+    solver: str | Any = "levenberg-marquardt",
+    starts: Sequence[tuple[float, float]] | None = None,
+    max_steps: int = 60,
+    warm_start: FitResult | None = None,
+    temporal_weight: float = 0.0,
+    robust_px: float | None = None,
+) -> FitResult:
+    """Fit per-joint t and the pose of ``template`` to one or more views of the same leaf.
+
+    Parameters
+    ----------
+    views : sequence of View
+        Silhouettes with their cameras (e.g. a side and a top view), fitted jointly.
+    template : LeafModel
+        The leaf's flat model (from its scan, or a preset of the right length).
+    solver : str or optimistix solver
+        ``"levenberg-marquardt"`` (default), ``"dogleg"``, ``"gauss-newton"``, ``"bfgs"`` or an
+        optimistix least-squares solver / minimiser instance.
+    starts : sequence of (azimuth_deg, inclination_deg), optional
+        Starting poses (guessed from the silhouettes when absent).
+    max_steps : int
+        Solver steps per stage.
+    warm_start : FitResult, optional
+        Also start from this fit (a previous frame of a time series).
+    temporal_weight : float
+        Weight of the pull toward ``warm_start`` (smoothness in time); needs ``warm_start``.
+    robust_px : float, optional
+        Scale of the robust coverage loss, px (default: half the leaf's length in px).
+
+    Returns
+    -------
+    FitResult
+    """
+    views = _check_views(views)
+    if temporal_weight < 0:
+        raise WiltfitError(f"temporal_weight must be >= 0; got {temporal_weight}")
+    case = _Case(views, template, warm_start, float(temporal_weight), starts, robust_px)
+    return _fit_case(case, solver, max_steps)
+
+
+def _silhouette_of(photo) -> tuple[np.ndarray, np.ndarray | None]:
+    """(mask, sdf) from an RGB photo, a bool mask or a :class:`wiltfit.silhouette.Silhouette`."""
+    from ..images import check_mask
+
+    if hasattr(photo, "mask") and hasattr(photo, "sdf"):
+        return check_mask(np.asarray(photo.mask), "mask", min_pixels=10), np.asarray(photo.sdf, dtype=float)
+    a = np.asarray(photo) if not isinstance(photo, (str, bytes)) and not hasattr(photo, "__fspath__") else None
+    if a is not None and a.ndim == 2 and a.dtype == bool:
+        return check_mask(a, "mask", min_pixels=10), None
+    from ..segmentation import segment_leaf
+
+    m = segment_leaf(photo)
+    return check_mask(np.asarray(m, dtype=bool), "mask", min_pixels=10), None
+
+
+def fit_photo(
+    photo,
+    *,
+    template,
+    px_per_cm: float,
+    base: tuple[float, float] | None = None,
+    view: str = "side",
+    **kwargs,
+) -> FitResult:
+    """Fit the wilting model to one orthographic photo of a leaf (the CLI's and demo's entry).
+
+    Parameters
+    ----------
+    photo : (H, W, 3) uint8 RGB, path, (H, W) bool mask, or Silhouette
+        The photo (segmented with :func:`wiltfit.segmentation.segment_leaf`) or its silhouette.
+    template : LeafModel
+        Flat model of the same leaf (from its scan, or a preset of the right length).
+    px_per_cm : float
+        Photo scale, px/cm.
+    base : (u, v), optional
+        Pixel of the leaf base in the photo, a hint; estimated from the silhouette when absent.
+    view : {"side", "top"}
+        A side view looks along +Y (image right +X, up +Z); a top view along -Z (right +X, up +Y).
+    **kwargs
+        Passed to :func:`fit_views` (``solver``, ``starts``, ``max_steps``, ...).
+
+    Returns
+    -------
+    FitResult
+
+    Raises
+    ------
+    WiltfitError
+        If no leaf is found in the photo, or a parameter is invalid.
+    """
+    from ..images import check_positive, finite_vector
+
+    s = check_positive(px_per_cm, "px_per_cm")
+    if view not in ("side", "top"):
+        raise WiltfitError(f"view must be 'side' or 'top'; got {view!r}")
+    if base is not None:
+        base = finite_vector(base, "base", 2, "a pixel (u, v)")
+    mask, sdf = _silhouette_of(photo)
+    return fit_views([View.orthographic(mask, px_per_cm=s, view=view, base=base, sdf=sdf)], template, **kwargs)
+
+
+def fit_series(
+    frames: Sequence[Sequence[View]],
+    template,
+    *,
+    temporal_weight: float = 0.02,
+    **kwargs,
+) -> list[FitResult]:
+    """Fit a time series of one leaf: frame k also starts from frame k-1's fit and is pulled
+    toward it with ``temporal_weight`` (smoothness in time). Each frame is a list of views."""
+    out: list[FitResult] = []
+    for views in frames:
+        prev = out[-1] if out and out[-1].converged else None
+        out.append(
+            fit_views(list(views), template, warm_start=prev, temporal_weight=temporal_weight if prev else 0.0, **kwargs)
+        )
+    return out
+
+
+def fit_batch(
+    cases: Sequence[Sequence[View]],
+    template,
+    *,
+    starts: Sequence[tuple[float, float]] | None = None,
+    max_steps: int = 60,
+    solver: str = "levenberg-marquardt",
+) -> list[FitResult]:
+    """Fit many leaves: each case (a list of views) with ``template``, or with its own when
+    ``template`` is a sequence of templates. Every leaf of a size bucket runs through the same
+    compiled stages (:func:`fit_views`), so a batch compiles once."""
+    cases = [_check_views(c) for c in cases]
+    if not cases:
+        raise WiltfitError("cases must contain at least one case")
+    templates = list(template) if isinstance(template, (list, tuple)) else [template] * len(cases)
+    if len(templates) != len(cases):
+        raise WiltfitError(f"give one template, or one per case ({len(cases)}); got {len(templates)}")
+    return [_fit_case(_Case(c, tp, starts=starts), solver, max_steps) for c, tp in zip(cases, templates)]

@@ -1,0 +1,252 @@
+"""The fit's objective: silhouette terms in every view plus weak priors, and the compiled solver.
+
+``residual(ys, args)`` is a pure function of the scaled parameters and :class:`FitArgs`; the
+template, the silhouettes, the stage's weights and a warm start all travel in ``args``, so one
+compiled program serves every leaf of a size bucket, every photo and every stage.
+
+Why the priors are what they are. The silhouette terms are mean squares in px², so a prior
+adds px² too, and each one is kept far below what a visible mismatch costs:
+
+- ``flat`` pulls each joint's ``t`` (not its logit) toward 0. A flat leaf seen from above only
+  shortens when it wilts, so the photo says nothing to first order about small t: a prior that
+  pulled toward t = ½ (as a prior on the logit around 0 does) made such a leaf hang down.
+  Toward 0 a leaf wilts only as far as its silhouette shows.
+- ``delta`` and ``smooth`` keep the per-joint corrections small and smooth along each vein
+  (stiff in the first stage, which fits the profiles only).
+- ``roll`` and ``scale`` keep the leaf near unrolled and near the template's size; ``offset``
+  keeps a base pixel the user gave near where it was put; ``ref`` pulls toward the previous
+  frame of a time series.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from ..camera import gravity_in_leaf, leaf_rotation
+from ..deform import skin
+from ..kinematics import pose
+from ..residual import silhouette_residual
+from ._template import N_POSE, OFFSET_PX, TemplateArrays
+
+__all__ = ["Stage", "FitArgs", "residual", "world_vertices", "Solver", "STAGES"]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the fit: prior weights (px² at full weight) and the residual's sharpness.
+
+    Attributes
+    ----------
+    name : str
+    delta, smooth, flat, shape, roll, scale, offset, ref : float
+        Prior weights (see the module docstring).
+    sharpness : float
+        1/px: how quickly the silhouette penalties vanish on the right side of an edge.
+    """
+
+    name: str
+    delta: float
+    smooth: float
+    flat: float
+    shape: float
+    roll: float
+    scale: float
+    offset: float
+    ref: float = 0.0
+    sharpness: float = 1.0
+
+    def replace(self, **kw) -> "Stage":
+        from dataclasses import replace
+
+        return replace(self, **kw)
+
+    def weights(self) -> "Weights":
+        return Weights(**{k: jnp.asarray(float(getattr(self, k))) for k in Weights.__annotations__})
+
+
+class Weights(eqx.Module):
+    """A stage's prior weights as arrays (traced: changing them does not recompile)."""
+
+    delta: Float[Array, ""]
+    smooth: Float[Array, ""]
+    flat: Float[Array, ""]
+    shape: Float[Array, ""]
+    roll: Float[Array, ""]
+    scale: Float[Array, ""]
+    offset: Float[Array, ""]
+    ref: Float[Array, ""]
+    sharpness: Float[Array, ""]
+
+
+#: The stages. 1: pose and profiles from many starts (per-joint corrections pinned by a stiff
+#: prior; roll and scale held: on a nearly edge-on view a smaller, rolled leaf can mimic a
+#: wrongly turned one). 2: everything, weakly regularised. 3: a sharper residual (4/px) and
+#: priors a hundred times weaker, to place the leaf's edge to a fraction of a pixel.
+STAGES = {
+    "profile": Stage("profile", delta=100.0, smooth=1.0, flat=0.02, shape=0.002, roll=5.0, scale=30.0, offset=0.02),
+    "joints": Stage("joints", delta=0.02, smooth=0.5, flat=0.02, shape=0.002, roll=0.5, scale=10.0, offset=0.02),
+    "refine": Stage(
+        "refine", delta=2e-4, smooth=5e-3, flat=2e-4, shape=2e-5, roll=0.5, scale=10.0, offset=0.02, sharpness=16.0
+    ),
+}
+
+
+class FitArgs(eqx.Module):
+    """Everything the residual reads besides the parameters (all traced)."""
+
+    tpl: TemplateArrays
+    targets: tuple
+    w: Weights
+    colscale: Float[Array, " p"]
+    y_ref: Float[Array, " p"]
+    base_known: Float[Array, " o"]
+    robust_px: Float[Array, " v"]
+
+
+def _split(y, n_views: int, n_coef: int):
+    p = y[:N_POSE]
+    c0 = N_POSE + 2 * n_views
+    off = (y[N_POSE:c0] * OFFSET_PX).reshape(n_views, 2)
+    return p, off, y[c0 : c0 + n_coef], y[c0 + n_coef :]
+
+
+def world_vertices(y, tpl: TemplateArrays, n_views: int):
+    """``(world vertices (V, 3) cm, base offsets (views, 2) px, t (J,), joints (J, 3) cm)`` of
+    unscaled parameters ``y``. Pure JAX."""
+    p, off, coef, delta = _split(y, n_views, tpl.basis.shape[1])
+    R = leaf_rotation(jnp.rad2deg(p[0]), jnp.rad2deg(p[1]), jnp.rad2deg(p[2]))
+    scale = jnp.exp(p[3])
+    t = jax.nn.sigmoid(tpl.basis @ coef + delta)
+    P, Rj = pose(tpl.rest, tpl.parent, t, down=gravity_in_leaf(R))
+    verts = skin(P, Rj, tpl.rest, tpl.vertices, tpl.bind_joints, tpl.bind_weights)
+    return scale * verts @ R.T, off, t, scale * P @ R.T
+
+
+def residual(ys, args: FitArgs):
+    """The residual vector of scaled parameters ``ys = y * colscale`` (px; its sum of squares
+    is the cost in px²)."""
+    tpl, w = args.tpl, args.w
+    nv = len(args.targets)
+    y = ys / args.colscale
+    world, off, t, _ = world_vertices(y, tpl, nv)
+    res = []
+    for k, tg in enumerate(args.targets):
+        px = tg.camera.project(world) + off[k]
+        res.append(
+            silhouette_residual(
+                px, tg, faces=tpl.faces, points=tpl.inside_idx, centroids=tpl.inside_faces,
+                robust_px=args.robust_px[k], sharpness=w.sharpness, face_valid=tpl.face_valid,
+                point_weights=tpl.inside_w, vertex_faces=tpl.vertex_faces,
+            )
+        )
+    p, off, coef, delta = _split(y, nv, tpl.basis.shape[1])
+    jv = tpl.joint_valid.astype(y.dtype)
+    n = jnp.maximum(jnp.sum(jv), 1.0)
+    n_rows = jnp.maximum(jnp.sum(jnp.any(tpl.d2 != 0, axis=1)), 1.0)
+    c0 = N_POSE + 2 * nv
+    res += [
+        jnp.sqrt(w.flat / n) * t * jv,
+        jnp.sqrt(w.delta / n) * delta * jv,
+        jnp.sqrt(w.smooth / n_rows) * (tpl.d2 @ delta),
+        jnp.sqrt(w.shape) * jnp.concatenate([coef[1:3], coef[4:6] * tpl.coef_valid[4:6]]),
+        jnp.stack([w.roll * p[2], w.scale * p[3]]),
+        jnp.sqrt(w.offset) * jnp.ravel(off) * args.base_known,
+        jnp.sqrt(w.ref / n) * (y[c0:] - args.y_ref[c0:]),
+    ]
+    return jnp.concatenate(res)
+
+
+def _loss(y, args):
+    r = residual(y * args.colscale, args)
+    return jnp.sum(r * r)
+
+
+_SOLVERS = {
+    # The damped normal equations (SPD for any damping > 0) by Cholesky: half the time per
+    # step of a QR of the tall damped Jacobian, same iterates here.
+    "levenberg-marquardt": lambda rtol, atol: optx.LevenbergMarquardt(
+        rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky())
+    ),
+    "dogleg": lambda rtol, atol: optx.Dogleg(rtol=rtol, atol=atol),
+    "gauss-newton": lambda rtol, atol: optx.GaussNewton(rtol=rtol, atol=atol),
+    "bfgs": lambda rtol, atol: optx.BFGS(rtol=rtol, atol=atol),
+}
+
+#: Outcome codes of a solve (traced as ints), by index.
+OUTCOMES = ("successful", "max steps reached", "non-finite values", "singular linear system", "diverged")
+
+
+class Solver:
+    """Compiled programs for one solver setting, shared by every template, photo and stage.
+
+    ``solve(y0 (B, p), args (batched))`` runs the least-squares solve on a batch of starts, the
+    parameters scaled inside by the Jacobian's column norms at the start (so that the damping
+    treats every parameter alike); ``loss(y (B, p), args)`` is the cost of many candidates.
+    """
+
+    def __init__(self, solver="levenberg-marquardt", *, max_steps: int = 60, rtol: float = 1e-4, atol: float = 1e-4):
+        from .._errors import WiltfitError
+
+        if isinstance(solver, str):
+            if solver not in _SOLVERS:
+                raise WiltfitError(f"solver must be one of {sorted(_SOLVERS)} or an optimistix solver; got {solver!r}")
+            solver = _SOLVERS[solver](rtol, atol)
+        self.max_steps = int(max_steps)
+
+        def solve(y0, args):
+            J = jax.jacfwd(lambda y: residual(y, args))(y0)
+            col = jnp.linalg.norm(J, axis=0)
+            col = jnp.where(jnp.isfinite(col), col, 1.0)
+            col = jnp.clip(col, 1e-3 * jnp.maximum(jnp.max(col), 1e-12), None)
+            a = eqx.tree_at(lambda x: x.colscale, args, col)
+            sol = optx.least_squares(residual, solver, y0 * col, args=a, max_steps=self.max_steps, throw=False)
+            r = residual(sol.value, a)
+            code = jnp.select(
+                [sol.result == optx.RESULTS.successful, sol.result == optx.RESULTS.nonlinear_max_steps_reached,
+                 sol.result == optx.RESULTS.nonfinite, sol.result == optx.RESULTS.singular],
+                [0, 1, 2, 3], 4,
+            )
+            return sol.value / col, code, sol.stats["num_steps"], jnp.sum(r * r)
+
+        self.solve = jax.jit(jax.vmap(solve))
+        self.loss = jax.jit(jax.vmap(_loss))
+        self.residual = jax.jit(lambda y, a: residual(y * a.colscale, a))
+        self.jacobian = jax.jit(jax.jacfwd(lambda y, a: residual(y * a.colscale, a)))
+        self.world = jax.jit(world_vertices, static_argnums=2)
+
+
+_SOLVER_CACHE: dict = {}
+
+
+def get_solver(solver="levenberg-marquardt", max_steps: int = 60) -> Solver:
+    """The shared :class:`Solver` for a setting (an optimistix solver instance gets its own)."""
+    key = (solver if isinstance(solver, str) else id(solver), int(max_steps))
+    if key not in _SOLVER_CACHE:
+        _SOLVER_CACHE[key] = Solver(solver, max_steps=max_steps)
+    return _SOLVER_CACHE[key]
+
+
+def make_args(tpl, targets, stage: Stage, *, y_ref, base_known, robust_px) -> FitArgs:
+    y_ref = jnp.asarray(np.asarray(y_ref, dtype=float))
+    return FitArgs(
+        tpl=tpl,
+        targets=tuple(targets),
+        w=stage.weights(),
+        colscale=jnp.ones_like(y_ref),
+        y_ref=y_ref,
+        base_known=jnp.asarray(np.repeat(np.asarray(base_known, dtype=float), 2)),
+        robust_px=jnp.asarray(np.asarray(robust_px, dtype=float)),
+    )
+
+
+def stack(items):
+    """Stack pytrees (args of several fits) along a new leading axis."""
+    return jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *items)

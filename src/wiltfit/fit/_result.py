@@ -1,0 +1,205 @@
+"""What a fit returns, and how it is judged: :class:`FitResult`, rendering, IoU and quality.
+
+A fit is judged by what the photo can show: the distance, in px, between the fitted leaf's
+outline and the silhouette's, against the silhouette's own thickness. IoU is reported but
+does not decide: a leaf seen nearly edge-on is 10-20 px thick, and a fit whose edge is one or
+two pixels off everywhere (as good as segmentation allows) has an IoU of only 0.8-0.9.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from jaxtyping import Float
+
+__all__ = ["FitResult", "render_mask", "iou", "fit_quality", "MAX_BOUNDARY_RATIO", "MIN_BOUNDARY_PX"]
+
+#: A fit converges when the 90th percentile of the two-sided outline distance (px) is at most
+#: this fraction of the silhouette's mean thickness, or ``MIN_BOUNDARY_PX``, whichever is more.
+MAX_BOUNDARY_RATIO = 0.25
+#: Below this outline distance (px) a fit is as close as segmentation and rasterising allow.
+MIN_BOUNDARY_PX = 2.0
+
+
+def render_mask(pixels: Float[np.ndarray, "V 2"], faces, shape: tuple[int, int], *, supersample: int = 4) -> np.ndarray:
+    """Rasterise projected triangles (px) into an ``(H, W)`` bool mask (OpenCV).
+
+    A pixel is on when at least half of it is covered, measured on a ``supersample``-times finer
+    grid; pixel centres sit at integer ``(u, v)``.
+    """
+    import cv2
+
+    H, W = shape
+    S = int(supersample)
+    img = np.zeros((H * S, W * S), dtype=np.uint8)
+    q = (np.asarray(pixels, dtype=float) + 0.5) * S - 0.5
+    if not np.all(np.isfinite(q)):
+        return np.zeros(shape, dtype=bool)
+    q = np.round(np.clip(q, -4 * W * S, 4 * W * S + 4 * H * S) * 16).astype(np.int32)
+    for f in np.asarray(faces):
+        cv2.fillConvexPoly(img, q[f], 1, lineType=cv2.LINE_8, shift=4)
+    cov = cv2.resize(img.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
+    return cov >= 0.5
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two bool masks (0 when both are empty)."""
+    u = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / u) if u else 0.0
+
+
+def _outline(mask: np.ndarray) -> np.ndarray:
+    import cv2
+
+    cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return np.concatenate([c[:, 0, :] for c in cs]) if cs else np.zeros((0, 2), dtype=int)
+
+
+def fit_quality(fitted: np.ndarray, target: np.ndarray) -> dict:
+    """How well a rendered fit matches its silhouette, in px.
+
+    Returns ``boundary_px`` (the larger of the two directed 90th percentiles of the distance
+    from one outline to the other), ``thickness_px`` (the silhouette's area over the length of
+    its skeleton: its mean thickness), ``tolerance_px`` (what a converged fit may not exceed)
+    and ``iou``.
+    """
+    import cv2
+    from skimage.morphology import skeletonize
+
+    fitted = np.asarray(fitted, dtype=bool)
+    target = np.asarray(target, dtype=bool)
+    thick = float(target.sum()) / max(float(skeletonize(target).sum()), 1.0)
+    out = dict(iou=iou(fitted, target), thickness_px=thick)
+    out["tolerance_px"] = max(MAX_BOUNDARY_RATIO * thick, MIN_BOUNDARY_PX)
+    if not fitted.any():
+        out["boundary_px"] = math.inf
+        return out
+    d = []
+    for a, b in ((fitted, target), (target, fitted)):
+        ob = np.zeros(b.shape, dtype=np.uint8)
+        pts = _outline(b)
+        ob[pts[:, 1], pts[:, 0]] = 1
+        dt = cv2.distanceTransform(1 - ob, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        pa = _outline(a)
+        d.append(float(np.percentile(dt[pa[:, 1], pa[:, 0]], 90)) if pa.size else math.inf)
+    out["boundary_px"] = max(d)
+    return out
+
+
+@dataclass(eq=False)
+class FitResult:
+    """The outcome of a fit.
+
+    Attributes
+    ----------
+    t : (n,) float
+        Fitted per-joint wilting parameter, in [0, 1] (``t[0]``, the base, is unused).
+    t_se : (n,) float
+        Standard errors of ``t`` from the Jacobian at the solution; NaN where the photo does
+        not determine a joint.
+    pose : dict
+        ``azimuth_deg``, ``inclination_deg``, ``roll_deg``, ``scale`` and ``base_px`` (the leaf
+        base's pixel in each view). From a side view alone the inclination trades off against
+        the wilting of the first midvein joint (nearly the same shape): read the shape and the
+        traits rather than the inclination alone.
+    pose_se : dict
+        Standard errors of the pose entries (degrees, scale, px); NaN where undetermined.
+    residual_px : float
+        Root-mean-square silhouette residual, px.
+    iou : float
+        Smallest IoU between the rendered fit and a view's silhouette.
+    iou_per_view : list of float
+    quality : list of dict
+        Per view, :func:`fit_quality`: ``boundary_px``, ``thickness_px``, ``tolerance_px``.
+    converged : bool
+        The solver succeeded and, in every view, the fitted outline lies within the
+        silhouette's tolerance (``boundary_px <= tolerance_px``).
+    result : str
+        The solver's verdict on the final stage (``"successful"``, ``"max steps reached"``, ...).
+    message : str
+        Why a fit is not converged ("" when it is).
+    steps : int
+        Solver steps over all stages and starts.
+    vertices : (V, 3) float
+        Deformed mesh vertices in the world frame (cm, +Z up, leaf base at the origin).
+    joints : (n, 3) float
+        Deformed joint positions, world frame.
+    mesh : trimesh.Trimesh
+        The deformed mesh (same faces, UVs and texture as the template).
+    traits : LeafTraits or None
+        Traits of the fitted leaf (``None`` only if the fit produced no finite shape).
+    masks : list of (H, W) bool
+        The rendered fit in each view.
+    target_masks : list of (H, W) bool
+        The silhouettes it was fitted to.
+    params : (p,) float
+        The raw parameter vector (for warm starts).
+    pixels : list of (V, 2) float
+        The fitted mesh's vertices in each view, px.
+    """
+
+    t: np.ndarray
+    t_se: np.ndarray
+    pose: dict
+    pose_se: dict
+    residual_px: float
+    iou: float
+    iou_per_view: list
+    quality: list
+    converged: bool
+    result: str
+    message: str
+    steps: int
+    vertices: np.ndarray
+    joints: np.ndarray
+    mesh: Any
+    traits: Any
+    masks: list = field(repr=False, default_factory=list)
+    target_masks: list = field(repr=False, default_factory=list)
+    params: np.ndarray = field(repr=False, default=None)
+    pixels: list = field(repr=False, default_factory=list)
+
+    @property
+    def boundary_px(self) -> float:
+        """The largest outline distance over the views, px (see :func:`fit_quality`)."""
+        return max(q["boundary_px"] for q in self.quality)
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary: plain floats and lists, ``None`` for what is unknown (NaN)."""
+        traits = self.traits.as_dict() if self.traits is not None else None
+        return _jsonable(
+            {
+                "traits": traits,
+                "iou": self.iou,
+                "iou_per_view": self.iou_per_view,
+                "boundary_px": self.boundary_px,
+                "quality": self.quality,
+                "t": self.t,
+                "t_se": self.t_se,
+                "pose": self.pose,
+                "pose_se": self.pose_se,
+                "residual_px": self.residual_px,
+                "converged": bool(self.converged),
+                "result": self.result,
+                "message": self.message,
+                "steps": int(self.steps),
+            }
+        )
+
+
+def _jsonable(d):
+    if isinstance(d, dict):
+        return {k: _jsonable(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in d]
+    if isinstance(d, (bool, np.bool_)):
+        return bool(d)
+    if isinstance(d, (str, type(None))):
+        return d
+    if isinstance(d, (int, np.integer)):
+        return int(d)
+    x = float(d)
+    return x if math.isfinite(x) else None

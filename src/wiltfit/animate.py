@@ -9,8 +9,9 @@ Outputs:
 
 * :func:`write_glb` — ONE glTF binary whose mesh carries the frames as POSITION morph targets
   and an animation channel on ``weights`` that plays them in order (any standard glTF viewer
-  plays it); UVs kept. glTF is +Y up in metres, so a root node turns our +Z-up centimetres into
-  that (the vertex data stay cm, +Z up);
+  plays it); UVs kept, materials double-sided. glTF is +Y up in metres, so a root node turns our
+  +Z-up centimetres into that (the vertex data stay cm, +Z up); the same GLB writer as
+  :func:`wiltfit.export.save_mesh`'s (``wiltfit._gltf``);
 * :func:`write_frames` — one PLY per frame;
 * :func:`write_preview` — an animated GIF rendered with PIL (orthographic, flat shaded).
 
@@ -164,7 +165,8 @@ def write_glb(
     morph target (its displacement from frame 0); one animation, ``"wilt"``, drives the mesh's
     morph ``weights`` so that key frame ``k`` shows fully at time ``frame_k / fps`` (linear in
     between). The stem, if any, is a second, static mesh. UVs are kept (glTF's v axis points down,
-    so ``v`` is stored as ``1 - v``, as trimesh does).
+    so ``v`` is stored as ``1 - v``, as trimesh does). The vertex data are cm, +Z up, under a root
+    node that converts them to glTF's metres, +Y up; materials are double-sided.
 
     Parameters
     ----------
@@ -183,7 +185,7 @@ def write_glb(
     Path
         The written file.
     """
-    import pygltflib as g
+    from ._gltf import MorphAnimation, Part, write_glb as _write
 
     if not isinstance(result, Wilt):
         raise WiltfitError(f"result must be a Wilt; got {type(result).__name__}")
@@ -193,87 +195,19 @@ def write_glb(
         raise WiltfitError(f"max_targets must be >= 2 or None; got {max_targets}")
     plant = result.plant
     keys = _keyframes(result.n_frames, max_targets)
-    base = result.vertices[0].astype(np.float32)
-    faces = plant.leaf_faces.astype(np.uint32)
-    uv = plant.leaf_uv.astype(np.float32).copy()
-    uv[:, 1] = 1.0 - uv[:, 1]
-
-    blob = bytearray()
-    views, accessors = [], []
-
-    def add(array: np.ndarray, acc_type: str, ctype: int, target: int | None, minmax=False) -> int:
-        data = np.ascontiguousarray(array).tobytes()
-        while len(blob) % 4:
-            blob.append(0)
-        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target))
-        blob.extend(data)
-        count = array.shape[0]
-        acc = g.Accessor(bufferView=len(views) - 1, componentType=ctype, count=count, type=acc_type)
-        if minmax:
-            flat = array.reshape(count, -1)
-            acc.min = [float(x) for x in flat.min(axis=0)]
-            acc.max = [float(x) for x in flat.max(axis=0)]
-        accessors.append(acc)
-        return len(accessors) - 1
-
-    FLOAT, UINT = g.FLOAT, g.UNSIGNED_INT
-    pos = add(base, g.VEC3, FLOAT, g.ARRAY_BUFFER, minmax=True)
-    tex = add(uv, g.VEC2, FLOAT, g.ARRAY_BUFFER)
-    idx = add(faces.reshape(-1), g.SCALAR, UINT, g.ELEMENT_ARRAY_BUFFER, minmax=True)
-    targets = []
-    for k in keys:
-        disp = (result.vertices[k] - result.vertices[0]).astype(np.float32)
-        targets.append({"POSITION": add(disp, g.VEC3, FLOAT, g.ARRAY_BUFFER, minmax=True)})
-    times = (keys / float(fps)).astype(np.float32)
-    t_in = add(times, g.SCALAR, FLOAT, None, minmax=True)
-    weights = np.eye(len(keys), dtype=np.float32).reshape(-1)
-    w_out = add(weights, g.SCALAR, FLOAT, None)
-
-    material = g.Material(
-        name="leaf", doubleSided=True,
-        pbrMetallicRoughness=g.PbrMetallicRoughness(
-            baseColorFactor=[0.30, 0.55, 0.20, 1.0], metallicFactor=0.0, roughnessFactor=0.8),
-    )
-    leaf_mesh = g.Mesh(
-        name="leaves",
-        primitives=[g.Primitive(attributes=g.Attributes(POSITION=pos, TEXCOORD_0=tex), indices=idx,
-                                material=0, targets=targets)],
-        weights=[0.0] * len(keys),
-        extras={"targetNames": [f"frame_{int(k):04d}" for k in keys]},
-    )
-    meshes = [leaf_mesh]
-    materials = [material]
-    nodes = [g.Node(name="plant", children=[1], rotation=[-0.70710678, 0.0, 0.0, 0.70710678],
-                    scale=[0.01, 0.01, 0.01]),
-             g.Node(name="leaves", mesh=0)]
+    parts = [Part(
+        name="leaves", vertices=result.vertices[0], faces=plant.leaf_faces, uv=plant.leaf_uv,
+        targets=result.vertices[keys], target_names=[f"frame_{int(k):04d}" for k in keys],
+    )]
     stem = plant.stem()
     if stem is not None:
-        sp = add(np.asarray(stem.vertices, dtype=np.float32), g.VEC3, FLOAT, g.ARRAY_BUFFER, minmax=True)
-        si = add(np.asarray(stem.faces, dtype=np.uint32).reshape(-1), g.SCALAR, UINT,
-                 g.ELEMENT_ARRAY_BUFFER, minmax=True)
-        materials.append(g.Material(name="stem", pbrMetallicRoughness=g.PbrMetallicRoughness(
-            baseColorFactor=[0.35, 0.45, 0.20, 1.0], metallicFactor=0.0, roughnessFactor=0.9)))
-        meshes.append(g.Mesh(name="stem", primitives=[
-            g.Primitive(attributes=g.Attributes(POSITION=sp), indices=si, material=1)]))
-        nodes.append(g.Node(name="stem", mesh=1))
-        nodes[0].children.append(2)
-    anim = g.Animation(
-        name="wilt",
-        samplers=[g.AnimationSampler(input=t_in, output=w_out, interpolation="LINEAR")],
-        channels=[g.AnimationChannel(sampler=0, target=g.AnimationChannelTarget(node=1, path="weights"))],
+        parts.append(Part(name="stem", vertices=np.asarray(stem.vertices), faces=np.asarray(stem.faces),
+                          color=(0.35, 0.45, 0.20, 1.0), roughness=0.9))
+    return _write(
+        path, parts, root_name="plant",
+        animation=MorphAnimation(name="wilt", part=0, times=keys / float(fps)),
+        extras={"frames": int(result.n_frames), "fps": float(fps)},
     )
-    gltf = g.GLTF2(
-        asset=g.Asset(version="2.0", generator="wiltfit"),
-        scene=0, scenes=[g.Scene(nodes=[0])], nodes=nodes, meshes=meshes, materials=materials,
-        accessors=accessors, bufferViews=views, buffers=[g.Buffer(byteLength=len(blob))],
-        animations=[anim],
-        extras={"units": "cm, +Z up (root node converts to glTF metres, +Y up)",
-                "frames": int(result.n_frames), "fps": float(fps)},
-    )
-    gltf.set_binary_blob(bytes(blob))
-    path = Path(path)
-    _atomic.write_bytes(path, b"".join(gltf.save_to_bytes()))
-    return path
 
 
 def write_frames(directory: str | os.PathLike, result: Wilt, *, every: int = 1) -> list[Path]:

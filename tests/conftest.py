@@ -32,3 +32,11 @@ def rng():
     import numpy as np
 
     return np.random.default_rng(1234)
+
+
+def gltf_frame(vertices_cm):
+    """wiltfit's (cm, +Z up) points where glTF (metres, +Y up) has them: x, z, -y over 100."""
+    import numpy as np
+
+    v = np.asarray(vertices_cm, dtype=float)
+    return np.column_stack([v[:, 0], v[:, 2], -v[:, 1]]) / 100.0

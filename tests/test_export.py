@@ -1,5 +1,6 @@
 """Mesh export keeps vertices, faces and UVs in PLY, OBJ and GLB, writes atomically, and rejects
-bad paths; the 3D figure shows the mesh and its skeleton."""
+bad paths; GLBs are in glTF's frame (metres, +Y up), textured and double-sided; the 3D figure
+shows the mesh and its skeleton."""
 
 import os
 
@@ -7,15 +8,42 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import REPO, gltf_frame
 from wiltfit import LeafModel, WiltfitError
 from wiltfit.export import save_mesh
+
+LENGTH_CM = 10.0
 
 
 @pytest.fixture(scope="module")
 def wilted():
-    m = LeafModel.from_preset("watermelon", length_cm=10.0)
+    m = LeafModel.from_preset("watermelon", length_cm=LENGTH_CM)
     t = np.linspace(0.0, 0.3, m.n_joints)
     return m, m.deform(t)
+
+
+@pytest.fixture(scope="module")
+def scanned():
+    """A template built from the shipped synthetic scan: its texture is the scan."""
+    import json
+
+    from wiltfit import load_image
+
+    case = REPO / "data_synthetic" / "demo"
+    truth = json.loads((case / "truth.json").read_text())
+    return LeafModel.from_scan(load_image(case / "scan.png"), px_per_cm=float(truth["scan_px_per_cm"]))
+
+
+@pytest.fixture(scope="module")
+def glbs(wilted, scanned, tmp_path_factory):
+    """GLBs of a flat template, a wilted leaf and a scanned template, written once."""
+    m, mesh = wilted
+    d = tmp_path_factory.mktemp("glb")
+    return {
+        "flat": save_mesh(m, d / "flat.glb"),
+        "wilted": save_mesh(mesh, d / "wilted.glb"),
+        "scanned": save_mesh(scanned, d / "scanned.glb"),
+    }
 
 
 @pytest.mark.parametrize("suffix", [".ply", ".obj", ".glb"])
@@ -24,18 +52,46 @@ def test_round_trip_keeps_vertices_faces_and_uvs(wilted, tmp_path, suffix):
     p = save_mesh(mesh, tmp_path / f"leaf{suffix}")
     assert p.exists()
     back = trimesh.load(p, process=False, force="mesh")
-    np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-6)
+    # PLY and OBJ hold wiltfit's frame (cm, +Z up), a GLB glTF's (m, +Y up)
+    expected = gltf_frame(mesh.vertices) if suffix == ".glb" else mesh.vertices
+    np.testing.assert_allclose(back.vertices, expected, atol=1e-6)
     np.testing.assert_array_equal(back.faces, mesh.faces)
     np.testing.assert_allclose(back.visual.uv, m.uv, atol=1e-6)
     # nothing temporary left behind
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
 
 
-def test_glb_embeds_the_texture(wilted, tmp_path):
+def test_glb_embeds_the_texture_pixel_for_pixel(wilted, scanned, glbs):
+    for model, name in [(wilted[0], "wilted"), (scanned, "scanned")]:
+        back = trimesh.load(glbs[name], process=False, force="mesh")
+        img = back.visual.material.baseColorTexture
+        assert img is not None and img.size == model.texture.size, name
+        np.testing.assert_array_equal(np.asarray(img.convert("RGB")), np.asarray(model.texture.convert("RGB")))
+        np.testing.assert_allclose(back.visual.uv, model.uv, atol=1e-6)
+
+
+def test_glb_is_in_metres_with_plus_y_up(wilted, glbs):
     m, mesh = wilted
-    back = trimesh.load(save_mesh(mesh, tmp_path / "leaf.glb"), process=False, force="mesh")
-    img = back.visual.material.baseColorTexture
-    assert img is not None and img.size == m.texture.size
+    flat = trimesh.load(glbs["flat"], process=False, force="mesh").vertices
+    # the flat leaf (base at the origin, tip at (L, 0, 0) cm) lies in glTF's ground plane, its
+    # tip at L / 100 m along +X
+    assert np.abs(flat[:, 1]).max() < 1e-9
+    tip = flat[np.argmax(flat[:, 0])]
+    np.testing.assert_allclose(tip, [LENGTH_CM / 100, 0.0, 0.0], atol=1e-3)
+    # the model's +Z (up) is glTF's +Y, the model's +Y (the leaf's left) glTF's -Z
+    back = trimesh.load(glbs["wilted"], process=False, force="mesh").vertices
+    np.testing.assert_allclose(back, gltf_frame(mesh.vertices), atol=1e-6)
+    v = np.asarray(mesh.vertices)
+    assert v[:, 2].min() < -1.0  # the wilted leaf hangs down: so does the GLB's
+    assert back[:, 1].min() == pytest.approx(v[:, 2].min() / 100, abs=1e-6)
+
+
+def test_glb_materials_are_double_sided(glbs):
+    import pygltflib
+
+    for name, path in glbs.items():
+        materials = pygltflib.GLTF2().load(str(path)).materials
+        assert materials and all(mat.doubleSided for mat in materials), name
 
 
 def test_objs_in_one_folder_keep_their_own_textures(wilted, tmp_path):

@@ -1,4 +1,9 @@
-"""Mesh files: PLY, OBJ (+ MTL and texture) and GLB through trimesh, UVs kept, written atomically.
+"""Mesh files: PLY, OBJ (+ MTL and texture) and GLB, UVs and texture kept, written atomically.
+
+PLY and OBJ go through trimesh and hold wiltfit's frame (cm, +Z up). GLB goes through the GLB
+writer the animations use (``wiltfit._gltf``): the vertex data are cm, +Z up under a root node
+that converts them to glTF's frame (metres, +Y up), the texture (a scan) is embedded, materials
+are double-sided, and the file passes the Khronos glTF validator.
 
 Every file is written to a temporary name in the target folder and renamed into place, so a
 reader never sees half a file and a failed export leaves nothing behind.
@@ -9,6 +14,8 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
+
+import numpy as np
 
 from . import _atomic
 from ._errors import WiltfitError
@@ -40,19 +47,42 @@ def _named_material(mesh, name: str):
     return out
 
 
+def _uv_texture(mesh):
+    """A mesh's ``(uv, texture image)``, each ``None`` where it has none."""
+    vis = mesh.visual
+    uv = getattr(vis, "uv", None) if getattr(vis, "kind", None) == "texture" else None
+    if uv is None:
+        return None, None
+    mat = getattr(vis, "material", None)
+    image = getattr(mat, "baseColorTexture", None)  # PBRMaterial
+    if image is None:
+        image = getattr(mat, "image", None)  # SimpleMaterial
+    return np.asarray(uv, dtype=float), image
+
+
+def _glb(mesh, p: Path) -> None:
+    from ._gltf import Part, write_glb
+
+    uv, texture = _uv_texture(mesh)
+    part = Part(name=_obj_name(p.stem), vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.faces),
+                uv=uv, texture=texture)
+    write_glb(p, [part], root_name="leaf")
+
+
 def save_mesh(mesh, path: str | os.PathLike) -> Path:
     """Write a mesh to PLY, OBJ or GLB, chosen by the file suffix, with its UVs.
 
     Parameters
     ----------
     mesh : trimesh.Trimesh or LeafModel
-        The mesh (a model's flat ``mesh`` if a :class:`wiltfit.LeafModel` is given).
-        Coordinates are written as they are (cm, +Z up).
+        The mesh (a model's flat ``mesh`` if a :class:`wiltfit.LeafModel` is given), cm, +Z up,
+        with its UVs and texture image if it has them.
     path : str or path-like
         Target file; ``.ply`` (UVs as vertex ``s, t``), ``.obj`` (with ``<stem>.mtl`` and the
         texture image ``<stem>_texture.png`` beside it, if the mesh has one, so OBJs in one
-        folder keep their own textures) or ``.glb`` (UVs and texture embedded).
-        The folder must exist.
+        folder keep their own textures), both in cm, +Z up; or ``.glb``: glTF's frame
+        (metres, +Y up) through a root node over the cm, +Z-up vertex data, UVs and texture
+        embedded, double-sided material. The folder must exist.
 
     Returns
     -------
@@ -62,8 +92,8 @@ def save_mesh(mesh, path: str | os.PathLike) -> Path:
     Raises
     ------
     WiltfitError
-        If the suffix is not one of the formats, the folder does not exist, or ``mesh`` is not
-        a mesh.
+        If the suffix is not one of the formats, the folder does not exist, ``mesh`` is not
+        a mesh, or (GLB) its vertices are not finite.
     """
     import trimesh
 
@@ -80,7 +110,7 @@ def save_mesh(mesh, path: str | os.PathLike) -> Path:
     if suffix == ".ply":
         _atomic.write_bytes(p, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
     elif suffix == ".glb":
-        _atomic.write_bytes(p, trimesh.exchange.gltf.export_glb(trimesh.Scene(mesh), include_normals=False))
+        _glb(mesh, p)
     else:
         from trimesh.exchange.obj import export_obj
 

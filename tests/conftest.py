@@ -5,6 +5,7 @@ from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+import contextlib
 import tempfile
 
 import jax
@@ -40,3 +41,23 @@ def gltf_frame(vertices_cm):
 
     v = np.asarray(vertices_cm, dtype=float)
     return np.column_stack([v[:, 0], v[:, 2], -v[:, 1]]) / 100.0
+
+
+@contextlib.contextmanager
+def capturing_fits():
+    """A context in which ``wiltfit.fit.fit_photo`` keeps every ``(template, result)`` it returns
+    in the list it yields (the command line looks ``fit_photo`` up when it runs)."""
+    import wiltfit.fit
+
+    real = wiltfit.fit.fit_photo
+    seen = []
+
+    def fit_photo(photo, *, template, **kw):
+        res = real(photo, template=template, **kw)
+        seen.append((template, res))
+        return res
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(wiltfit.fit, "fit_photo", fit_photo)
+        yield seen
+

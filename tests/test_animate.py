@@ -1,10 +1,12 @@
-"""Animation output: morph-target GLB, frame meshes, GIF preview, and `wiltfit animate`."""
+"""Animation output: morph-target GLB (glTF's frame, double-sided), frame meshes, GIF preview,
+and `wiltfit animate`."""
 
 import json
 
 import numpy as np
 import pytest
 
+from conftest import gltf_frame
 from wiltfit import WiltfitError
 from wiltfit.animate import wilt, write_frames, write_glb, write_preview
 from wiltfit.plant import Plant, strip_leaf
@@ -113,11 +115,17 @@ def test_bad_output_arguments_raise_a_named_error(result, tmp_path):
     assert not (tmp_path / "x.glb").exists()
 
 
-def test_cli_animate_writes_everything_atomically(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def cli_animation(tmp_path_factory):
+    """One `wiltfit animate` run: (exit status, the folder it was asked to write)."""
     from wiltfit.cli import main
 
-    out = tmp_path / "anim"
-    rc = main(["-q", "animate", "--frames", "5", "--out", str(out)])
+    out = tmp_path_factory.mktemp("cli") / "anim"
+    return main(["-q", "animate", "--frames", "5", "--out", str(out)]), out
+
+
+def test_cli_animate_writes_everything_atomically(cli_animation):
+    rc, out = cli_animation
     assert rc == 0
     names = sorted(p.name for p in out.iterdir())
     assert names == ["animation.json", "frames", "preview.gif", "wilt.glb"]
@@ -125,7 +133,41 @@ def test_cli_animate_writes_everything_atomically(tmp_path, capsys):
     assert summary["frames"] == 5 and len(summary["t"]) == 5
     assert len(list((out / "frames").iterdir())) == 5
     # nothing left behind next to it
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["anim"]
+    assert sorted(p.name for p in out.parent.iterdir()) == ["anim"]
+
+
+@pytest.fixture(scope="module")
+def glbs(result, cli_animation, tmp_path_factory):
+    """Animation GLBs: the two-leaf plant with its stem (all frames, and 5 key frames), and the
+    command line's."""
+    d = tmp_path_factory.mktemp("glb")
+    return [write_glb(d / "all.glb", result, max_targets=None), write_glb(d / "five.glb", result, max_targets=5),
+            cli_animation[1] / "wilt.glb"]
+
+
+def test_glb_root_node_turns_cm_z_up_into_metres_y_up(result, glbs):
+    import trimesh
+
+    scene = trimesh.load(str(glbs[0]), force="scene")
+
+    def world(node):
+        transform, geometry = scene.graph[node]
+        return trimesh.transform_points(scene.geometry[geometry].vertices, transform)
+
+    np.testing.assert_allclose(world("leaves"), gltf_frame(result.vertices[0]), atol=1e-6)
+    np.testing.assert_allclose(world("stem"), gltf_frame(result.plant.stem().vertices), atol=1e-6)
+    # the plant stands up: its 10 cm stem rises 0.1 m along glTF's +Y
+    stem = world("stem")
+    assert stem[:, 1].min() == pytest.approx(0.0, abs=1e-6)
+    assert stem[:, 1].max() == pytest.approx(0.10, abs=1e-6)
+
+
+def test_glb_materials_are_double_sided(glbs):
+    import pygltflib as g
+
+    for path in glbs:
+        materials = g.GLTF2().load(str(path)).materials
+        assert materials and all(m.doubleSided for m in materials), path
 
 
 @pytest.mark.parametrize(

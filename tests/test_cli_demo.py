@@ -7,6 +7,7 @@ import pytest
 import trimesh
 from PIL import Image
 
+from conftest import capturing_fits, gltf_frame
 from wiltfit.cli import main
 
 
@@ -27,11 +28,24 @@ def test_demo_rejects_an_incomplete_case(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """One `wiltfit demo` run: (exit status, what it printed, its folder, template, fit result)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("demo") / "demo"
+    printed = io.StringIO()
+    with capturing_fits() as seen, contextlib.redirect_stdout(printed):
+        rc = main(["demo", "--out", str(out), "--no-cache"])
+    ((template, result),) = seen
+    return rc, printed.getvalue(), out, template, result
+
+
 @pytest.mark.slow
-def test_demo_writes_outputs_that_open_and_match_the_truth(tmp_path, capsys):
-    out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--no-cache"]) == 0
-    printed = capsys.readouterr().out
+def test_demo_writes_outputs_that_open_and_match_the_truth(demo):
+    rc, printed, out, _, _ = demo
+    assert rc == 0
     assert "tip drop (cm)" in printed and "IoU" in printed
     fit = json.loads((out / "fit.json").read_text())
     for key in ("tip_drop_cm", "droop_angle_deg", "projected_area_cm2"):
@@ -44,3 +58,18 @@ def test_demo_writes_outputs_that_open_and_match_the_truth(tmp_path, capsys):
     assert len(mesh.vertices) > 100 and np.all(np.isfinite(mesh.vertices))
     with Image.open(out / "overlay.png") as im:
         assert im.size[0] > 600 and im.size[1] > 200
+
+
+@pytest.mark.slow
+def test_demo_glb_is_the_textured_fitted_leaf_in_metres_with_plus_y_up(demo):
+    import pygltflib
+
+
+    _, _, out, template, result = demo
+    back = trimesh.load(out / "leaf.glb", force="mesh", process=False)
+    texture = back.visual.material.baseColorTexture
+    assert texture is not None  # the scan, not a placeholder
+    np.testing.assert_array_equal(np.asarray(texture.convert("RGB")), np.asarray(template.texture.convert("RGB")))
+    np.testing.assert_allclose(back.vertices, gltf_frame(result.vertices), atol=1e-6)
+    assert all(m.doubleSided for m in pygltflib.GLTF2().load(str(out / "leaf.glb")).materials)
+

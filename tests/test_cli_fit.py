@@ -2,10 +2,13 @@
 with one line on bad input, nothing half-written."""
 
 import json
+from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pytest
 
+from conftest import capturing_fits, gltf_frame
 from wiltfit.cli import main
 
 FIT_KEYS = {"traits", "iou", "t", "converged"}
@@ -234,6 +237,13 @@ def test_a_failure_while_writing_leaves_nothing_behind(case_dir, tmp_path, monke
     assert not list(tmp_path.iterdir())
 
 
+class Fitted(NamedTuple):
+    rc: int
+    out: Path
+    template: object  # the LeafModel the command line built from the scan
+    result: object  # fit_photo's FitResult
+
+
 @pytest.fixture(scope="module")
 def fitted(case_dir, tmp_path_factory):
     """One `wiltfit fit` run on the synthetic case with its scan as the template."""
@@ -242,12 +252,14 @@ def fitted(case_dir, tmp_path_factory):
     if not hasattr(wiltfit.fit, "fit_photo"):  # pragma: no cover - until the fit lands
         pytest.skip("wiltfit.fit.fit_photo is not in this checkout yet")
     out = tmp_path_factory.mktemp("fit") / "result"
-    rc = main(_fit_argv(case_dir, out))
-    return rc, out
+    with capturing_fits() as seen:
+        rc = main(_fit_argv(case_dir, out))
+    ((template, result),) = seen
+    return Fitted(rc, out, template, result)
 
 
 def test_fit_writes_the_contracted_outputs(fitted, case_dir):
-    rc, out = fitted
+    rc, out = fitted.rc, fitted.out
     assert rc == 0
     assert sorted(p.name for p in out.iterdir()) == ["fit.json", "leaf.glb", "overlay.png"]
     res = json.loads((out / "fit.json").read_text())
@@ -263,7 +275,7 @@ def test_fit_traits_are_near_the_truth_and_match_the_mesh(fitted, case_dir):
 
     from wiltfit.traits import projected_area
 
-    _, out = fitted
+    out = fitted.out
     res, tr = json.loads((out / "fit.json").read_text()), _truth(case_dir)
     # A top view shows the projected area directly (the tip drop only through foreshortening).
     # The accuracy targets are tested on the library's fit; here the command line must carry
@@ -271,7 +283,9 @@ def test_fit_traits_are_near_the_truth_and_match_the_mesh(fitted, case_dir):
     assert res["traits"]["projected_area_cm2"] == pytest.approx(tr["traits"]["projected_area_cm2"], rel=0.1)
     assert res["traits"]["tip_drop_cm"] > 0
     mesh = trimesh.load(out / "leaf.glb", force="mesh", process=False)
-    area = projected_area(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    world = np.asarray(mesh.vertices)  # glTF's frame (m, +Y up) back to wiltfit's (cm, +Z up)
+    v = 100.0 * np.column_stack([world[:, 0], -world[:, 2], world[:, 1]])
+    area = projected_area(v, np.asarray(mesh.faces))
     assert area == pytest.approx(res["traits"]["projected_area_cm2"], rel=1e-3)
 
 
@@ -279,7 +293,7 @@ def test_fit_outputs_are_readable(fitted):
     import trimesh
     from PIL import Image
 
-    _, out = fitted
+    out = fitted.out
     with Image.open(out / "overlay.png") as im:
         assert im.size[0] > 200 and im.size[1] > 100
     mesh = trimesh.load(out / "leaf.glb", force="mesh")
@@ -287,9 +301,38 @@ def test_fit_outputs_are_readable(fitted):
 
 
 def test_fit_leaves_no_hidden_files(fitted):
-    rc, out = fitted
+    rc, out = fitted.rc, fitted.out
     assert rc == 0
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_fitted_glb_has_the_scan_as_its_texture(fitted):
+    import trimesh
+
+    back = trimesh.load(fitted.out / "leaf.glb", force="mesh", process=False)
+    texture = back.visual.material.baseColorTexture
+    assert texture is not None
+    scan = np.asarray(fitted.template.texture.convert("RGB"))
+    np.testing.assert_array_equal(np.asarray(texture.convert("RGB")), scan)
+    np.testing.assert_allclose(back.visual.uv, fitted.template.uv, atol=1e-6)
+
+
+def test_fitted_glb_is_in_metres_with_plus_y_up(fitted):
+    import trimesh
+
+    world = np.asarray(trimesh.load(fitted.out / "leaf.glb", force="mesh", process=False).vertices)
+    v = np.asarray(fitted.result.vertices)  # the fitted leaf, cm, +Z up
+    np.testing.assert_allclose(world, gltf_frame(v), atol=1e-6)
+    # the model's height (+Z, cm) is glTF's +Y in metres; the 10 cm leaf spans about 0.1 m
+    np.testing.assert_allclose(world[:, 1], v[:, 2] / 100, atol=1e-6)
+    assert 0.07 < np.ptp(world, axis=0).max() < 0.11
+
+
+def test_fitted_glb_material_is_double_sided(fitted):
+    import pygltflib
+
+    materials = pygltflib.GLTF2().load(str(fitted.out / "leaf.glb")).materials
+    assert len(materials) == 1 and materials[0].doubleSided
 
 
 def test_the_command_line_fills_its_persistent_compilation_cache(tmp_path):

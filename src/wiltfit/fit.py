@@ -782,11 +782,15 @@ _POSE_JIT = jax.jit(_pose_traced)
 
 
 def _mesh_like(mesh, vertices, trimesh):
+    """``mesh``'s faces, UVs and material (the template's scan as texture) on new vertices."""
     out = trimesh.Trimesh(vertices=vertices, faces=np.asarray(mesh.faces), process=False)
     vis = getattr(mesh, "visual", None)
     uv = getattr(vis, "uv", None) if vis is not None else None
     if uv is not None:
-        out.visual = trimesh.visual.TextureVisuals(uv=np.asarray(uv))
+        # Without the material trimesh makes up a grey placeholder image and the scan is lost.
+        mat = getattr(vis, "material", None)
+        out.visual = trimesh.visual.TextureVisuals(
+            uv=np.asarray(uv), material=None if mat is None else mat.copy())
     return out
 
 

@@ -28,8 +28,8 @@ def register(subparsers) -> None:
         description=(
             "Run the whole job on the shipped synthetic case (data_synthetic/demo): segment the "
             "photo, build the leaf template from its flat scan, fit per-joint wilting t and the "
-            "leaf's pose, and write overlay.png, leaf.glb (cm, +Z up) and fit.json. Prints the "
-            "fitted traits (tip drop cm, droop angle deg, projected area cm²) beside the truth."
+            "leaf's pose, and write overlay.png, leaf.glb (metres, +Y up, as glTF has it) and "
+            "fit.json. Prints the fitted traits (tip drop cm, droop angle deg, projected area cm²) beside the truth."
         ),
     )
     p.add_argument(

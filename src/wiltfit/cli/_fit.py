@@ -7,9 +7,9 @@
     wiltfit fit PHOTO --leaf PRESET --length-cm F --px-per-cm F [--base U,V] [--view side|top] --out DIR
 
 Writes ``DIR/fit.json`` (traits, IoU, per-joint t, converged flag, pose, standard errors, ...),
-``DIR/overlay.png`` and ``DIR/leaf.glb`` (the fitted leaf, cm, +Z up). Everything is written into
-a temporary folder beside DIR and renamed into place at the end, so DIR is either complete or
-untouched. Bad input, or a photo whose silhouette the leaf cannot explain, exits with status 2
+``DIR/overlay.png`` and ``DIR/leaf.glb`` (the fitted leaf textured with the scan, in glTF's metres,
++Y up). Everything is written into a temporary folder beside DIR and renamed into place at the
+end, so DIR is either complete or untouched. Bad input, or a photo whose silhouette the leaf cannot explain, exits with status 2
 and one line on stderr.
 
 Compiled solvers are kept in JAX's persistent compilation cache (``$WILTFIT_CACHE_DIR``, else

@@ -1,12 +1,12 @@
-"""Animation output: morph-target GLB (glTF's frame, double-sided), frame meshes, GIF preview,
-and `wiltfit animate`."""
+"""Animation output: morph-target GLB (glTF's frame, double-sided, valid for the Khronos
+validator), frame meshes, GIF preview, and `wiltfit animate`."""
 
 import json
 
 import numpy as np
 import pytest
 
-from conftest import gltf_frame
+from conftest import gltf_frame, gltf_problems
 from wiltfit import WiltfitError
 from wiltfit.animate import wilt, write_frames, write_glb, write_preview
 from wiltfit.plant import Plant, strip_leaf
@@ -168,6 +168,10 @@ def test_glb_materials_are_double_sided(glbs):
     for path in glbs:
         materials = g.GLTF2().load(str(path)).materials
         assert materials and all(m.doubleSided for m in materials), path
+
+
+def test_glbs_pass_the_khronos_validator(glbs, validate_gltf):
+    assert gltf_problems(validate_gltf(*glbs)) == []
 
 
 @pytest.mark.parametrize(

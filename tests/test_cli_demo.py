@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from conftest import capturing_fits, gltf_frame
+from conftest import capturing_fits, gltf_frame, gltf_problems
 from wiltfit.cli import main
 
 
@@ -73,3 +73,9 @@ def test_demo_glb_is_the_textured_fitted_leaf_in_metres_with_plus_y_up(demo):
     np.testing.assert_allclose(back.vertices, gltf_frame(result.vertices), atol=1e-6)
     assert all(m.doubleSided for m in pygltflib.GLTF2().load(str(out / "leaf.glb")).materials)
 
+
+@pytest.mark.slow
+def test_demo_glb_passes_the_khronos_validator(demo, validate_gltf):
+
+    _, _, out, _, _ = demo
+    assert gltf_problems(validate_gltf(out / "leaf.glb")) == []

@@ -8,7 +8,7 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 
-from conftest import capturing_fits, gltf_frame
+from conftest import capturing_fits, gltf_frame, gltf_problems
 from wiltfit.cli import main
 
 FIT_KEYS = {"traits", "iou", "t", "converged"}
@@ -333,6 +333,10 @@ def test_fitted_glb_material_is_double_sided(fitted):
 
     materials = pygltflib.GLTF2().load(str(fitted.out / "leaf.glb")).materials
     assert len(materials) == 1 and materials[0].doubleSided
+
+
+def test_fitted_glb_passes_the_khronos_validator(fitted, validate_gltf):
+    assert gltf_problems(validate_gltf(fitted.out / "leaf.glb")) == []
 
 
 def test_the_command_line_fills_its_persistent_compilation_cache(tmp_path):

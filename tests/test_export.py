@@ -1,6 +1,6 @@
 """Mesh export keeps vertices, faces and UVs in PLY, OBJ and GLB, writes atomically, and rejects
-bad paths; GLBs are in glTF's frame (metres, +Y up), textured and double-sided; the 3D figure
-shows the mesh and its skeleton."""
+bad paths; GLBs are in glTF's frame (metres, +Y up), textured, double-sided and valid for the
+Khronos validator; the 3D figure shows the mesh and its skeleton."""
 
 import os
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import REPO, gltf_frame
+from conftest import REPO, gltf_frame, gltf_problems
 from wiltfit import LeafModel, WiltfitError
 from wiltfit.export import save_mesh
 
@@ -92,6 +92,11 @@ def test_glb_materials_are_double_sided(glbs):
     for name, path in glbs.items():
         materials = pygltflib.GLTF2().load(str(path)).materials
         assert materials and all(mat.doubleSided for mat in materials), name
+
+
+def test_glbs_pass_the_khronos_validator(glbs, validate_gltf):
+    reports = validate_gltf(*glbs.values())
+    assert gltf_problems(reports) == []
 
 
 def test_objs_in_one_folder_keep_their_own_textures(wilted, tmp_path):

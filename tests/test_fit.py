@@ -59,8 +59,6 @@ def test_unknown_standard_errors_are_nan_and_null_in_json(side_fits):
 
 
 def test_the_side_vein_restart_keeps_the_pose_and_the_midvein(side_fits):
-    from wiltfit.fit import _restart_veins
-
     case, fit = side_fits[0]
     lay = _layout(case.model, 1)
     y = _restart_veins(lay, fit.params)

@@ -9,8 +9,10 @@
 Writes ``DIR/fit.json`` (traits, IoU, per-joint t, converged flag, pose, standard errors, ...),
 ``DIR/overlay.png`` and ``DIR/leaf.glb`` (the fitted leaf textured with the scan, in glTF's metres,
 +Y up). Everything is written into a temporary folder beside DIR and renamed into place at the
-end, so DIR is either complete or untouched. Bad input, or a photo whose silhouette the leaf cannot explain, exits with status 2
-and one line on stderr.
+end, so DIR is either complete or untouched. Exit status 0 when the fit converged; 3 when it ran
+but did not (every output written, ``"converged": false`` and the reason in fit.json, one warning
+line); 2 on bad input (a photo with no leaf, a bad number) with one line on stderr and nothing
+written.
 
 Compiled solvers are kept in JAX's persistent compilation cache (``$WILTFIT_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/wiltfit/jax`` or ``~/.cache/wiltfit/jax``), so a second run starts faster.
@@ -162,17 +164,7 @@ def _finite(x):
 
 def _target_mask(res, photo, base, view):
     """The silhouette the fit saw, for the overlay."""
-    for name in ("target_masks", "targets_masks", "silhouettes"):
-        ms = getattr(res, name, None)
-        if ms:
-            m = ms[0]
-            return getattr(m, "mask", m)
-    m = getattr(res, "target_mask", None)
-    if m is not None:
-        return getattr(m, "mask", m)
-    from ..segmentation import segment_leaf
-
-    return segment_leaf(photo)  # as fit_photo does
+    return res.target_masks[0]
 
 
 def write_outputs(out, res, photo, summary: dict, *, target_mask, extra: dict | None = None) -> None:
@@ -263,8 +255,6 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     res = fit_photo(photo, template=template, px_per_cm=px, base=base, view=args.view, solver=args.solver)
     seconds = time.perf_counter() - t0
-    if not res.converged:
-        raise WiltfitError(f"the fit did not converge ({res.message or res.result}); nothing written")
     if res.traits is None:
         raise WiltfitError("the fit produced no finite leaf shape; nothing written")
 
@@ -272,9 +262,13 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     write_outputs(out, res, photo, summary, target_mask=_target_mask(res, photo, base, args.view))
     traits = res.traits
+    if not res.converged:
+        # outputs are written (fit.json says converged: false and why); exit status 3
+        log.warning("%s: the fit did not converge: %s", out, res.message or res.result)
+        return 3
     log.info(
-        "%s: IoU %.3f, tip drop %.2f cm, droop %.1f deg, projected area %.1f cm2 (%.0f s)",
-        out, res.iou, traits.tip_drop_cm, traits.droop_angle_deg, traits.projected_area_cm2, seconds,
+        "%s: outline within %.1f px (IoU %.3f), tip drop %.2f cm, droop %.1f deg, projected area %.1f cm2 (%.0f s)",
+        out, res.boundary_px, res.iou, traits.tip_drop_cm, traits.droop_angle_deg, traits.projected_area_cm2, seconds,
     )
     return 0
 
@@ -301,7 +295,7 @@ def _summary(res, photo_path, args, px, base, template_desc, seconds) -> dict:
 
 #: Columns of traits.csv (units in the names).
 CSV_COLUMNS = (
-    "photo", "converged", "iou", "tip_drop_cm", "droop_angle_deg", "projected_area_cm2",
+    "photo", "converged", "iou", "boundary_px", "tip_drop_cm", "droop_angle_deg", "projected_area_cm2",
     "projected_area_ratio", "fit_seconds", "message",
 )
 
@@ -342,9 +336,10 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
             res = fit_photo(photo, template=template, px_per_cm=px, base=base, view=args.view, solver=args.solver)
             seconds = time.perf_counter() - t0
             ok = bool(res.converged and res.traits is not None)
-            row = {"photo": str(path), "converged": ok, "iou": f"{res.iou:.4f}", "fit_seconds": f"{seconds:.2f}",
+            row = {"photo": str(path), "converged": ok, "iou": f"{res.iou:.4f}", "boundary_px": f"{res.boundary_px:.2f}",
+                   "fit_seconds": f"{seconds:.2f}",
                    "message": "" if ok else (res.message or str(res.result))}
-            if ok:
+            if res.traits is not None:
                 tr = res.traits
                 row.update(tip_drop_cm=f"{tr.tip_drop_cm:.4f}", droop_angle_deg=f"{tr.droop_angle_deg:.3f}",
                            projected_area_cm2=f"{tr.projected_area_cm2:.4f}",
@@ -352,11 +347,9 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
                 summary = _summary(res, path, args, px, base, template_desc, seconds)
                 write_outputs(tmp / name, res, photo, summary,
                               target_mask=_target_mask(res, photo, base, args.view))
-            else:
-                log.warning("%s: not fitted (%s)", path, row["message"])
+            if not ok:
+                log.warning("%s: not converged (%s)", path, row["message"])
             rows.append(row)
-        if not any(r["converged"] for r in rows):
-            raise WiltfitError(f"none of the {len(rows)} photos could be fitted; nothing written")
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, restval="")
         w.writeheader()
@@ -364,4 +357,4 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
         (tmp / "traits.csv").write_text(buf.getvalue())
     n_ok = sum(r["converged"] for r in rows)
     log.info("%s: %d of %d photos fitted; traits in %s", out, n_ok, len(rows), out / "traits.csv")
-    return 0
+    return 0 if n_ok == len(rows) else 3

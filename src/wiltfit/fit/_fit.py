@@ -251,7 +251,8 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args) ->
         m = render_mask(px, faces, v.mask.shape)
         masks.append(m)
         ious.append(iou(m, v.mask))
-        quality.append(fit_quality(m, v.mask))
+        s_px = float(v.camera.px_per_cm) if isinstance(v.camera, OrthographicCamera) else 50.0
+        quality.append(fit_quality(m, v.mask, length_px=scale * float(template.length_cm) * s_px))
         bases.append((np.asarray(v.camera.project(jnp.zeros((1, 3))))[0] + off[k]).tolist())
     r = np.asarray(sol.residual(jnp.asarray(y), args))
     t_se, pose_se = _standard_errors(sol, lay, y, args, r, nJ, scale)
@@ -443,7 +444,26 @@ def fit_photo(
     if base is not None:
         base = finite_vector(base, "base", 2, "a pixel (u, v)")
     mask, sdf = _silhouette_of(photo)
+    if view == "top":
+        mask, sdf = _without_petiole(mask, photo), None
     return fit_views([View.orthographic(mask, px_per_cm=s, view=view, base=base, sdf=sdf)], template, **kwargs)
+
+
+def _without_petiole(mask: np.ndarray, photo) -> np.ndarray:
+    """A top view's silhouette with the petiole cut off as a template's is
+    (:func:`wiltfit.scan.find_base_tip`): the template has no petiole, and a stalk left in the
+    silhouette would pull the leaf toward it."""
+    from ..scan import find_base_tip
+
+    image = None
+    a = np.asarray(photo) if not isinstance(photo, (str, bytes)) and not hasattr(photo, "__fspath__") else None
+    if a is not None and a.ndim == 3:
+        image = a
+    try:
+        blade = find_base_tip(mask, image)[2]["blade"]
+    except WiltfitError:
+        return mask
+    return blade if blade.sum() >= 0.8 * mask.sum() else mask
 
 
 def fit_series(

@@ -94,7 +94,7 @@ STAGES = {
     "profile": Stage("profile", delta=100.0, smooth=1.0, flat=0.02, shape=0.002, roll=5.0, scale=30.0, offset=0.02),
     "joints": Stage("joints", delta=0.02, smooth=0.5, flat=0.02, shape=0.002, roll=0.5, scale=10.0, offset=0.02),
     "refine": Stage(
-        "refine", delta=2e-4, smooth=5e-3, flat=2e-4, shape=2e-5, roll=0.5, scale=10.0, offset=0.02, sharpness=16.0
+        "refine", delta=2e-4, smooth=5e-3, flat=0.02, shape=2e-5, roll=0.5, scale=10.0, offset=0.02, sharpness=16.0
     ),
 }
 
@@ -150,13 +150,13 @@ def residual(ys, args: FitArgs):
     p, off, coef, delta = _split(y, nv, tpl.basis.shape[1])
     jv = tpl.joint_valid.astype(y.dtype)
     n = jnp.maximum(jnp.sum(jv), 1.0)
-    n_rows = jnp.maximum(jnp.sum(jnp.any(tpl.d2 != 0, axis=1)), 1.0)
+    n_rows = jnp.maximum(jnp.sum(jnp.any(tpl.d2 != 0, axis=1).astype(y.dtype)), 1.0)
     c0 = N_POSE + 2 * nv
     res += [
         jnp.sqrt(w.flat / n) * t * jv,
         jnp.sqrt(w.delta / n) * delta * jv,
         jnp.sqrt(w.smooth / n_rows) * (tpl.d2 @ delta),
-        jnp.sqrt(w.shape) * jnp.concatenate([coef[1:3], coef[4:6] * tpl.coef_valid[4:6]]),
+        jnp.sqrt(w.shape) * jnp.concatenate([coef[1:3], coef[4:6] * tpl.coef_valid[4:6].astype(y.dtype)]),
         jnp.stack([w.roll * p[2], w.scale * p[3]]),
         jnp.sqrt(w.offset) * jnp.ravel(off) * args.base_known,
         jnp.sqrt(w.ref / n) * (y[c0:] - args.y_ref[c0:]),

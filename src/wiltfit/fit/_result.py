@@ -15,11 +15,13 @@ from typing import Any
 import numpy as np
 from jaxtyping import Float
 
-__all__ = ["FitResult", "render_mask", "iou", "fit_quality", "MAX_BOUNDARY_RATIO", "MIN_BOUNDARY_PX"]
+__all__ = ["FitResult", "render_mask", "iou", "fit_quality", "MAX_BOUNDARY_RATIO", "MAX_BOUNDARY_LENGTH", "MIN_BOUNDARY_PX"]
 
 #: A fit converges when the 90th percentile of the two-sided outline distance (px) is at most
-#: this fraction of the silhouette's mean thickness, or ``MIN_BOUNDARY_PX``, whichever is more.
+#: this fraction of the silhouette's mean thickness, or ``MIN_BOUNDARY_PX``, whichever is more,
+#: and at most ``MAX_BOUNDARY_LENGTH`` of the leaf's length in px.
 MAX_BOUNDARY_RATIO = 0.25
+MAX_BOUNDARY_LENGTH = 0.02
 #: Below this outline distance (px) a fit is as close as segmentation and rasterising allow.
 MIN_BOUNDARY_PX = 2.0
 
@@ -58,13 +60,14 @@ def _outline(mask: np.ndarray) -> np.ndarray:
     return np.concatenate([c[:, 0, :] for c in cs]) if cs else np.zeros((0, 2), dtype=int)
 
 
-def fit_quality(fitted: np.ndarray, target: np.ndarray) -> dict:
+def fit_quality(fitted: np.ndarray, target: np.ndarray, *, length_px: float = math.inf) -> dict:
     """How well a rendered fit matches its silhouette, in px.
 
     Returns ``boundary_px`` (the larger of the two directed 90th percentiles of the distance
     from one outline to the other), ``thickness_px`` (the silhouette's area over the length of
     its skeleton: its mean thickness), ``tolerance_px`` (what a converged fit may not exceed)
-    and ``iou``.
+    and ``iou``. ``length_px`` is the leaf's length in the photo's pixels: the tolerance never
+    exceeds ``MAX_BOUNDARY_LENGTH`` of it (a blob is thick, a leaf outline is not that loose).
     """
     import cv2
     from skimage.morphology import skeletonize
@@ -73,7 +76,7 @@ def fit_quality(fitted: np.ndarray, target: np.ndarray) -> dict:
     target = np.asarray(target, dtype=bool)
     thick = float(target.sum()) / max(float(skeletonize(target).sum()), 1.0)
     out = dict(iou=iou(fitted, target), thickness_px=thick)
-    out["tolerance_px"] = max(MAX_BOUNDARY_RATIO * thick, MIN_BOUNDARY_PX)
+    out["tolerance_px"] = max(min(MAX_BOUNDARY_RATIO * thick, MAX_BOUNDARY_LENGTH * length_px), MIN_BOUNDARY_PX)
     if not fitted.any():
         out["boundary_px"] = math.inf
         return out

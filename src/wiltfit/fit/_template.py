@@ -28,8 +28,10 @@ OFFSET_PX = 10.0  # px per unit of the base-offset parameters
 #: Points of the inside term: up to this many vertices and as many face centroids.
 N_INSIDE = 200
 
-_JOINT_BUCKETS = (32, 48, 64, 96, 128, 192, 256, 384, 512)
-_COEF_BUCKETS = (8, 16, 32, 64)
+# Few, coarse buckets: each is one compile (tens of seconds), each fit costs the bucket's size.
+_JOINT_BUCKETS = (32, 64, 128, 256, 512)
+_MESH_BUCKETS = (512, 1024, 2048, 4096, 8192)
+_COEF_BUCKETS = (16, 32, 64)
 
 
 def _ceil_bucket(n: int, buckets, step: int) -> int:
@@ -185,7 +187,8 @@ class Layout:
         parent_p[0] = -1
         verts_p = np.zeros((V, 3))
         verts_p[: verts.shape[0]] = verts
-        verts_p[verts.shape[0] :] = verts[0]
+        # placeholder vertices far away (bound to the root): never a sample's nearest vertex
+        verts_p[verts.shape[0] :] = verts[0] + np.array([1e4, 1e4, 0.0])
         k = b.joints.shape[1]
         bj = np.zeros((V, k), dtype=np.int64)
         bj[: verts.shape[0]] = b.joints
@@ -218,16 +221,13 @@ class Layout:
         # faces around each vertex, padded with the (invalid) placeholder face F - 1
         n_around = np.bincount(faces.ravel(), minlength=verts.shape[0])
         M = max(int(n_around.max()), 1)
-        M = _ceil_bucket(M, (16, 24, 32), 16) if pad else M
+        M = _ceil_bucket(M, (16, 32), 16) if pad else M
         vf = np.full((V, M), F - 1 if F > faces.shape[0] else 0, dtype=np.int64)
         fill = np.zeros(verts.shape[0], dtype=np.int64)
         for fi, f in enumerate(faces):
             for vi in f:
                 vf[vi, fill[vi]] = fi
                 fill[vi] += 1
-        if F == faces.shape[0]:  # unpadded: repeat a vertex's own first face
-            for vi in range(verts.shape[0]):
-                vf[vi, fill[vi]:] = vf[vi, 0]
         restart = np.arange(J)
         for v in veins[1:]:
             restart[v[1:]] = v[0]

@@ -167,8 +167,8 @@ def _stub_fit(converged=True, mesh_ok=True):
         }
         return SimpleNamespace(
             converged=converged, message="" if converged else "IoU 0.31 < 0.85", result="stub",
-            t=t, traits=traits, iou=0.95, masks=[mask], mesh=template.mesh if mesh_ok else None,
-            as_dict=lambda: dict(summary),
+            t=t, traits=traits, iou=0.95, masks=[mask], target_masks=[mask], boundary_px=1.0,
+            mesh=template.mesh if mesh_ok else None, as_dict=lambda: dict(summary),
         )
 
     fit_photo.calls = calls
@@ -210,7 +210,7 @@ def test_a_preset_template_is_built_from_leaf_and_length(case_dir, tmp_path, mon
     assert res["template"] == {"preset": "watermelon", "length_cm": 14.0}
 
 
-def test_reruns_replace_results_and_a_fit_that_does_not_converge_exits_2_keeping_them(case_dir, tmp_path, monkeypatch, capsys):
+def test_reruns_replace_results_and_a_fit_that_does_not_converge_exits_3_writing_them(case_dir, tmp_path, monkeypatch, capsys, caplog):
     import wiltfit.fit
 
     monkeypatch.setattr(wiltfit.fit, "fit_photo", _stub_fit(), raising=False)
@@ -219,11 +219,15 @@ def test_reruns_replace_results_and_a_fit_that_does_not_converge_exits_2_keeping
     first = (out / "fit.json").stat().st_mtime_ns
     assert _run(_fit_argv(case_dir, out)) == 0  # a second run replaces the results
     assert (out / "fit.json").stat().st_mtime_ns != first
-    before = {p.name: p.read_bytes() for p in out.iterdir()}
     capsys.readouterr()
     monkeypatch.setattr(wiltfit.fit, "fit_photo", _stub_fit(converged=False), raising=False)
-    _assert_one_line_error(capsys, _run(_fit_argv(case_dir, out)), "converge", "IoU 0.31")
-    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    caplog.clear()
+    assert _run(_fit_argv(case_dir, out)) == 3
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "converge" in warnings[0] and "IoU 0.31" in warnings[0]  # one warning line
+    assert sorted(p.name for p in out.iterdir()) == ["fit.json", "leaf.glb", "overlay.png"]
+    res = json.loads((out / "fit.json").read_text())
+    assert res["converged"] is False
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
 
@@ -433,13 +437,13 @@ def test_several_photos_give_one_folder_each_and_a_traits_csv(case_dir, tmp_path
     argv = _fit_argv(case_dir, out)
     i = argv.index(str(case_dir / "photo.png"))
     argv[i:i + 1] = photos
-    assert _run(argv) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["plant_a", "plant_c", "traits.csv"]
+    assert _run(argv) == 3  # one photo did not converge
+    assert sorted(p.name for p in out.iterdir()) == ["plant_a", "plant_b", "plant_c", "traits.csv"]
     assert sorted(p.name for p in (out / "plant_a").iterdir()) == ["fit.json", "leaf.glb", "overlay.png"]
     with open(out / "traits.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [r["photo"] for r in rows] == photos
     assert [r["converged"] for r in rows] == ["True", "False", "True"]
-    assert rows[1]["tip_drop_cm"] == "" and "IoU" in rows[1]["message"]
+    assert "IoU" in rows[1]["message"]  # its traits are written, flagged by the converged column
     assert float(rows[0]["tip_drop_cm"]) == pytest.approx(json.loads((out / "plant_a" / "fit.json").read_text())["traits"]["tip_drop_cm"], abs=1e-3)
     assert {"tip_drop_cm", "droop_angle_deg", "projected_area_cm2"} <= set(rows[0])

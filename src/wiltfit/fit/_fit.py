@@ -41,6 +41,8 @@ __all__ = ["View", "fit_views", "fit_photo", "fit_series", "fit_batch", "guess_b
 N_TRACKS = 4
 #: Candidates scored per call in stage 0 (a fixed size: one compiled scoring program).
 SCORE_CHUNK = 64
+#: Weight of the inclination prior (px per rad) when every view is a top view.
+TOP_INCLINE = 10.0
 #: Silhouette samples of stage 0's scoring (fewer than the solver's: it only ranks starts).
 SCORE_SAMPLES = dict(n_boundary=64, n_interior=32)
 
@@ -131,7 +133,12 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
             raise WiltfitError("warm_start must be a FitResult of the same template and number of views")
         y_ref = np.asarray(case.warm.params, dtype=float)
 
+    # from above alone, raised and lowered leaves look alike: the inclination is held near 0
+    top_only = all(v.view == "top" for v in views)
+    incline = TOP_INCLINE if top_only else 0.0
+
     def args_for(stage):
+        stage = stage.replace(incline=incline)
         return make_args(lay.arrays, targets, stage, y_ref=y_ref, base_known=known, robust_px=robust)
 
     steps = 0
@@ -140,7 +147,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     Y, keys = candidates(views, lay, template, anchors=anchors, starts=case.starts)
     a1 = args_for(STAGES["profile"])
     coarse = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf, **SCORE_SAMPLES) for v in views]
-    a0 = make_args(lay.arrays, coarse, STAGES["profile"], y_ref=y_ref, base_known=known, robust_px=robust)
+    a0 = make_args(lay.arrays, coarse, STAGES["profile"].replace(incline=incline), y_ref=y_ref, base_known=known, robust_px=robust)
     losses = _score(sol, Y, a0)
     pick = pick_diverse(losses, keys, N_TRACKS)
     Y0 = [Y[i] for i in pick]

@@ -13,6 +13,8 @@ adds px² too, and each one is kept far below what a visible mismatch costs:
   Toward 0 a leaf wilts only as far as its silhouette shows.
 - ``delta`` and ``smooth`` keep the per-joint corrections small and smooth along each vein
   (stiff in the first stage, which fits the profiles only).
+- ``incline`` (only without a side view) keeps the base's inclination near 0: from above, a
+  leaf raised by an angle looks the same as one lowered by it, and as a shorter one.
 - ``roll`` and ``scale`` keep the leaf near unrolled and near the template's size; ``offset``
   keeps a base pixel the user gave near where it was put; ``ref`` pulls toward the previous
   frame of a time series.
@@ -62,6 +64,7 @@ class Stage:
     offset: float
     ref: float = 0.0
     sharpness: float = 1.0
+    incline: float = 0.0
 
     def replace(self, **kw) -> "Stage":
         from dataclasses import replace
@@ -84,6 +87,7 @@ class Weights(eqx.Module):
     offset: Float[Array, ""]
     ref: Float[Array, ""]
     sharpness: Float[Array, ""]
+    incline: Float[Array, ""]
 
 
 #: The stages. 1: pose and profiles from many starts (per-joint corrections pinned by a stiff
@@ -157,7 +161,7 @@ def residual(ys, args: FitArgs):
         jnp.sqrt(w.delta / n) * delta * jv,
         jnp.sqrt(w.smooth / n_rows) * (tpl.d2 @ delta),
         jnp.sqrt(w.shape) * jnp.concatenate([coef[1:3], coef[4:6] * tpl.coef_valid[4:6].astype(y.dtype)]),
-        jnp.stack([w.roll * p[2], w.scale * p[3]]),
+        jnp.stack([w.roll * p[2], w.scale * p[3], w.incline * p[1]]),
         jnp.sqrt(w.offset) * jnp.ravel(off) * args.base_known,
         jnp.sqrt(w.ref / n) * (y[c0:] - args.y_ref[c0:]),
     ]

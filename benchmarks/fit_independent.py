@@ -49,6 +49,11 @@ def fit_case(case, *, views=("side",), source="photo"):
     from wiltfit.segmentation import segment_leaf
 
     tpl = wiltfit.LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+    if source == "photo" and len(views) == 1:  # the user's path: segmentation, stem, base
+        v = views[0]
+        t0 = time.perf_counter()
+        fit = wiltfit.fit_photo(case.photos[v], template=tpl, px_per_cm=case.px_per_cm[v], view=v)
+        return fit, time.perf_counter() - t0
     vs = []
     for v in views:
         mask = segment_leaf(case.photos[v]) if source == "photo" else case.masks[v]

@@ -505,3 +505,79 @@ def segment_leaf(
     sizes = np.bincount(lab.ravel(), minlength=n + 1)
     sizes[0] = 0
     return lab == int(np.argmax(sizes))
+
+
+def split_stem(mask: Bool[np.ndarray, "H W"], *, max_width_ratio: float = 0.6) -> tuple[np.ndarray, np.ndarray | None]:
+    """Split a stem (or petiole) off a leaf's silhouette, and where it met the leaf.
+
+    A stem is a thin part of the silhouette that runs off the image (toward the plant and its
+    pot): the part that an opening removes, connected to the image border, at least three times
+    as long as it is wide. The opening's radius grows until such a part separates, up to
+    ``max_width_ratio`` of the leaf's half-thickness (the leaf's own thin tip is thinner still,
+    but it ends inside the image). Where the stem meets what is left is the leaf's base.
+
+    Parameters
+    ----------
+    mask : (H, W) bool
+        The silhouette of a leaf, maybe with its stem.
+    max_width_ratio : float
+        The widest stem tried, as a fraction of the leaf's half-thickness (the largest value of
+        the silhouette's distance transform).
+
+    Returns
+    -------
+    leaf : (H, W) bool
+        The silhouette without the stem (``mask`` itself when no stem is found).
+    base : (2,) float or None
+        Pixel ``(u, v)`` where the stem met the leaf, or None.
+    """
+    from scipy import ndimage
+
+    from .images import check_mask
+
+    m = check_mask(mask, "mask", min_pixels=1)
+    H, W = m.shape
+    edt = ndimage.distance_transform_edt(m)
+    R = float(edt.max())
+    border = np.zeros_like(m)
+    border[0, :] = border[-1, :] = border[:, 0] = border[:, -1] = True
+    if not (m & border).any():
+        return m, None
+    for r in range(1, max(1, int(max_width_ratio * R)) + 1):
+        pad = r + 1
+        opened = ndimage.binary_opening(np.pad(m, pad), structure=_disk(r))[pad:-pad, pad:-pad]
+        if not opened.any():
+            break
+        lab_core, n_core = ndimage.label(opened)
+        if n_core == 0:
+            break
+        sizes = np.bincount(lab_core.ravel())
+        sizes[0] = 0
+        core = lab_core == int(np.argmax(sizes))
+        if (core & border).any():
+            continue  # the leaf itself reaches the border at this radius: no stem to split yet
+        thin = m & ~ndimage.binary_dilation(core, structure=_disk(1), iterations=1)
+        lab, n = ndimage.label(thin, structure=np.ones((3, 3)))
+        for k in range(1, n + 1):
+            part = lab == k
+            if not (part & border).any():
+                continue
+            width = 2.0 * float(edt[part].max())
+            length = float(np.ptp(np.nonzero(part)[0])) + float(np.ptp(np.nonzero(part)[1]))
+            if length < 3.0 * width:
+                continue
+            contact = ndimage.binary_dilation(part, structure=np.ones((3, 3))) & m & ~part
+            if not contact.any():
+                continue
+            leaf = m & ~part
+            lab2, n2 = ndimage.label(leaf)
+            if n2 > 1:
+                s2 = np.bincount(lab2.ravel())
+                s2[0] = 0
+                leaf = lab2 == int(np.argmax(s2))
+            cv, cu = np.nonzero(contact & leaf)
+            if cu.size == 0:
+                continue
+            return leaf, np.array([float(cu.mean()), float(cv.mean())])
+        break
+    return m, None

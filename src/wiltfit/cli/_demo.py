@@ -70,8 +70,8 @@ def _load_case(case: Path | None):
     # Installed without the source tree: render the same case from its seed.
     from ..synth import make_case
 
-    c = make_case(5, view="top", image_size=(240, 180))
-    return c.photo, c.scan, dict(c.truth), "rendered (seed 5)"
+    c = make_case(7, view="side", image_size=(480, 360))
+    return c.photo, c.scan, dict(c.truth), "rendered (seed 7)"
 
 
 def _table(rows: list[tuple[str, str, str]]) -> str:

@@ -39,6 +39,8 @@ __all__ = ["View", "fit_views", "fit_photo", "fit_series", "fit_batch", "guess_b
 
 #: Candidate starts carried through every stage (the batch size of the one compiled solve).
 N_TRACKS = 4
+#: Solver steps of stage 1 (coarse: pose and profiles; the later stages refine).
+STAGE1_STEPS = 30
 #: Candidates scored per call in stage 0 (a fixed size: one compiled scoring program).
 SCORE_CHUNK = 64
 #: Weight of the inclination prior (px per rad) when every view is a top view.
@@ -142,6 +144,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
         return make_args(lay.arrays, targets, stage, y_ref=y_ref, base_known=known, robust_px=robust)
 
     steps = 0
+    sol1 = get_solver(solver, min(max_steps, STAGE1_STEPS))
     # stage 0: score many starts, keep N_TRACKS
     anchors = [np.asarray(v.camera.anchor, dtype=float) if isinstance(v.camera, OrthographicCamera) else np.zeros(2) for v in views]
     Y, keys = candidates(views, lay, template, anchors=anchors, starts=case.starts)
@@ -159,9 +162,10 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     # stage 1 on every track; stages 2-4 go on from the best
     stage2 = STAGES["joints"].replace(ref=case.temporal_weight if case.warm is not None else 0.0)
     stage3 = STAGES["refine"].replace(ref=stage2.ref)
-    Ys, codes, n, loss = _solve(sol, Y0, a1)
+    Ys, codes, n, loss = _solve(sol1, Y0, a1)
     steps += int(n.sum())
     froms = [int(np.argmin(np.where(np.isfinite(loss), loss, np.inf)))]
+    rivals = _rivals(sol1, lay, Ys, loss, froms[0], a1, len(views))
     finals = []
     a3 = args_for(stage3)
     for i in froms:
@@ -179,7 +183,41 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
         finals.append(cand)
     finals.sort(key=lambda c: c[0] if np.isfinite(c[0]) else np.inf)
     _, y_best, code_best = finals[0]
-    return _finish(sol, lay, template, views, targets, y_best, code_best, steps, a3)
+    res = _finish(sol, lay, template, views, targets, y_best, code_best, steps, a3)
+    if rivals and res.converged:
+        res.converged = False
+        res.message = "; ".join(m for m in (res.message, rivals) if m)
+    return res
+
+
+#: Two starts whose first-stage costs are within this factor explain the photo about as well.
+RIVAL_COST = 1.25
+#: ... and if their chord droops differ by more than this (deg), the photo does not decide.
+RIVAL_DROOP_DEG = 5.0
+
+
+def _rivals(sol, lay, Ys, loss, best, args, n_views) -> str:
+    """Why the photo leaves the shape undecided, or "": another track of stage 1 fits about as
+    well (cost within ``RIVAL_COST``) with a chord droop more than ``RIVAL_DROOP_DEG`` apart
+    (a leaf seen from its other end, or turned the other way)."""
+    tip = int(lay.veins[0][-1])
+
+    def droop(y):
+        _, _, _, joints = sol.world(jnp.asarray(y), args.tpl, n_views)
+        d = np.asarray(joints[tip] - joints[0])
+        return math.degrees(math.atan2(-d[2], math.hypot(d[0], d[1])))
+
+    lb = float(loss[best])
+    if not np.isfinite(lb):
+        return ""
+    d0 = droop(Ys[best])
+    for i in range(len(Ys)):
+        if i != best and np.isfinite(loss[i]) and loss[i] <= RIVAL_COST * lb:
+            di = droop(Ys[i])
+            if abs(di - d0) > RIVAL_DROOP_DEG:
+                return (f"ambiguous: another pose explains the silhouette about as well (cost {loss[i]:.3g} vs "
+                        f"{lb:.3g} px^2) with a droop of {di:.0f} instead of {d0:.0f} deg")
+    return ""
 
 
 def _score(sol, Y: np.ndarray, args) -> np.ndarray:
@@ -196,18 +234,10 @@ def _score(sol, Y: np.ndarray, args) -> np.ndarray:
 
 
 def _solve(sol, Y0: np.ndarray, args):
-    """One stage on every track; tracks out of steps go on once more (the lower cost wins)."""
+    """One stage on every track (a stage out of steps hands on where it got to)."""
     batched = stack([args] * len(Y0))
     y, code, n, loss = (np.asarray(x) for x in sol.solve(jnp.asarray(Y0), batched))
-    n = n.astype(int)
-    if np.any(code == 1):
-        y2, code2, n2, loss2 = (np.asarray(x) for x in sol.solve(jnp.asarray(y), batched))
-        redo = (code == 1) & np.isfinite(loss2) & (loss2 <= loss)
-        y = np.where(redo[:, None], y2, y)
-        code = np.where(redo, code2, code)
-        loss = np.where(redo, loss2, loss)
-        n = n + np.where(code == 1, n2, 0).astype(int)
-    return y, code, n, loss
+    return y, code, n.astype(int), loss
 
 
 def _restart_veins(lay: Layout, y) -> np.ndarray:
@@ -285,10 +315,13 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args) ->
                 "the silhouette may not be this leaf, or the scale is wrong"
             )
     result = OUTCOMES[int(code)]
-    if code != 0:
+    # out of steps is no failure where the outline is within tolerance (the photo decides);
+    # non-finite values or a singular system are
+    solved = code in (0, 1)
+    if not solved:
         messages.append(f"the solver stopped: {result}")
     converged = (
-        finite and traits is not None and code == 0 and all(q["boundary_px"] <= q["tolerance_px"] for q in quality)
+        finite and traits is not None and solved and all(q["boundary_px"] <= q["tolerance_px"] for q in quality)
     )
     mesh = template.mesh_with_vertices(world_v)
     return FitResult(
@@ -451,9 +484,44 @@ def fit_photo(
     if base is not None:
         base = finite_vector(base, "base", 2, "a pixel (u, v)")
     mask, sdf = _silhouette_of(photo)
+    known = base is not None
     if view == "top":
         mask, sdf = _without_petiole(mask, photo), None
-    return fit_views([View.orthographic(mask, px_per_cm=s, view=view, base=base, sdf=sdf)], template, **kwargs)
+    else:
+        mask, stem_base = _without_stem(mask, photo)
+        if stem_base is not None:
+            sdf = None
+            if base is None:  # where the stem meets the leaf: the base, as a hint
+                base = stem_base
+    v = View.orthographic(mask, px_per_cm=s, view=view, base=base, sdf=sdf)
+    return fit_views([v], template, **kwargs)
+
+
+def _without_stem(mask: np.ndarray, photo):
+    """A side view's silhouette without the stem that runs off the image, and where the stem
+    met the leaf (:func:`wiltfit.segmentation.split_stem`). For a photo, the stem is looked for
+    in everything unlike the backdrop (a brown or grey stem is not green)."""
+    from ..segmentation import segment_leaf, split_stem
+
+    a = np.asarray(photo) if not isinstance(photo, (str, bytes)) and not hasattr(photo, "__fspath__") else None
+    full = mask
+    if a is not None and a.ndim == 3:
+        try:
+            fg = segment_leaf(a, method="background")
+        except WiltfitError:
+            fg = None
+        if fg is not None and (fg & mask).sum() >= 0.8 * mask.sum() and fg.sum() <= 4 * mask.sum():
+            full = fg | mask
+    leaf, base = split_stem(full)
+    if base is None:
+        return mask, None
+    return leaf & _dilate(mask, 2) if a is not None and a.ndim == 3 else leaf, base
+
+
+def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    from scipy import ndimage
+
+    return ndimage.binary_dilation(mask, iterations=r)
 
 
 def _without_petiole(mask: np.ndarray, photo) -> np.ndarray:

@@ -92,13 +92,13 @@ class Weights(eqx.Module):
 
 #: The stages. 1: pose and profiles from many starts (per-joint corrections pinned by a stiff
 #: prior; roll and scale held: on a nearly edge-on view a smaller, rolled leaf can mimic a
-#: wrongly turned one). 2: everything, weakly regularised. 3: a sharper residual (4/px) and
+#: wrongly turned one). 2: everything, weakly regularised. 3: a sharper residual (8/px) and
 #: priors a hundred times weaker, to place the leaf's edge to a fraction of a pixel.
 STAGES = {
     "profile": Stage("profile", delta=100.0, smooth=1.0, flat=0.02, shape=0.002, roll=5.0, scale=30.0, offset=0.02),
     "joints": Stage("joints", delta=0.02, smooth=0.5, flat=0.02, shape=0.002, roll=0.5, scale=10.0, offset=0.02),
     "refine": Stage(
-        "refine", delta=2e-4, smooth=5e-3, flat=0.02, shape=2e-5, roll=0.5, scale=10.0, offset=0.02, sharpness=16.0
+        "refine", delta=2e-4, smooth=5e-3, flat=0.02, shape=2e-5, roll=0.5, scale=10.0, offset=0.02, sharpness=8.0
     ),
 }
 

@@ -118,8 +118,8 @@ class FitResult:
     quality : list of dict
         Per view, :func:`fit_quality`: ``boundary_px``, ``thickness_px``, ``tolerance_px``.
     converged : bool
-        The solver succeeded and, in every view, the fitted outline lies within the
-        silhouette's tolerance (``boundary_px <= tolerance_px``).
+        The solver ended normally (successful, or out of steps) and, in every view, the fitted
+        outline lies within the silhouette's tolerance (``boundary_px <= tolerance_px``).
     result : str
         The solver's verdict on the final stage (``"successful"``, ``"max steps reached"``, ...).
     message : str

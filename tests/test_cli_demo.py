@@ -50,7 +50,8 @@ def test_demo_writes_outputs_that_open_and_match_the_truth(demo):
     fit = json.loads((out / "fit.json").read_text())
     for key in ("tip_drop_cm", "droop_angle_deg", "projected_area_cm2"):
         assert np.isfinite(fit["traits"][key])
-    assert fit["converged"] is True and fit["iou"] > 0.85
+    assert fit["converged"] is True
+    assert fit["boundary_px"] <= min(q["tolerance_px"] for q in fit["quality"])  # what converged means
     truth = fit["truth"]["traits"]
     # the demo leaf is 10 cm long: the fitted tip drop is within 1 cm of the truth
     assert abs(fit["traits"]["tip_drop_cm"] - truth["tip_drop_cm"]) < 1.0

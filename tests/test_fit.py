@@ -135,7 +135,7 @@ def test_a_vmapped_batch_fits_like_one_leaf_at_a_time(side_fits):
     from wiltfit.fit import fit_batch
 
     some = side_fits[:3]
-    views = [[View.orthographic(c.mask, px_per_cm=c.px_per_cm, view="side", base=tuple(c.base_px))] for c, _ in some]
+    views = [[View.orthographic(c.mask, px_per_cm=c.px_per_cm, view="side")] for c, _ in some]  # as fit_photo did
     batch = fit_batch(views, some[0][0].model)
     for (case, single), b in zip(some, batch):
         assert b.iou == pytest.approx(single.iou, abs=0.03)

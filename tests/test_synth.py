@@ -159,7 +159,7 @@ def test_bad_arguments_raise_naming_the_problem(model, kw, word):
 
 
 def test_committed_demo_case_is_what_the_generator_makes(model):
-    """data_synthetic/demo matches `wiltfit synth --seed 5 --size 240,180 --view top` (its README
+    """data_synthetic/demo matches `wiltfit synth --seed 7 --size 480,360 --view side` (its README
     command)."""
     from pathlib import Path
 
@@ -167,7 +167,7 @@ def test_committed_demo_case_is_what_the_generator_makes(model):
 
     d = Path(__file__).resolve().parent.parent / "data_synthetic" / "demo"
     truth = json.loads((d / "truth.json").read_text())
-    c = make_case(5, view="top", model=model, image_size=(240, 180))
+    c = make_case(7, view="side", model=model, image_size=(480, 360))
     assert np.allclose(truth["t"], c.truth["t"], atol=1e-9)
     assert truth["pose"] == pytest.approx(c.truth["pose"])
     assert truth["px_per_cm"] == c.px_per_cm and np.allclose(truth["base_px"], c.base_px)

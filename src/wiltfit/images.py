@@ -201,9 +201,10 @@ def check_positive(x, name: str) -> float:
     return f
 
 
-def check_mask(mask, name: str = "mask", *, min_pixels: int = 1, min_size: int = 1) -> np.ndarray:
+def check_mask(mask, name: str = "mask", *, min_pixels: int = 1, min_size: int = 1, integers: bool = False) -> np.ndarray:
     """Validate a silhouette: an ``(H, W)`` bool array of at least ``min_size`` px a side with
     at least ``min_pixels`` pixels on. Checked in that order (ndim, shape, dtype, content).
+    With ``integers``, 0/1 integer arrays are accepted too (and returned as bool).
 
     Raises
     ------
@@ -216,10 +217,13 @@ def check_mask(mask, name: str = "mask", *, min_pixels: int = 1, min_size: int =
     if m.shape[0] < min_size or m.shape[1] < min_size:
         raise WiltfitError(f"{name} must be at least {min_size}x{min_size} px; got {m.shape}")
     if m.dtype != bool:
-        raise WiltfitError(f"{name} must be a bool array; got dtype {m.dtype}")
+        if not (integers and m.dtype.kind in "iu" and np.all((m == 0) | (m == 1))):
+            what = "a bool array (or 0/1 integers)" if integers else "a bool array"
+            raise WiltfitError(f"{name} must be {what}; got dtype {m.dtype}")
+        m = m.astype(bool)
     n = int(m.sum())
     if n < min_pixels:
         if n == 0:
-            raise WiltfitError(f"{name} is empty: no leaf was found")
+            raise WiltfitError(f"{name} is empty: it holds no silhouette (no leaf was found)")
         raise WiltfitError(f"{name} must contain a silhouette (>= {min_pixels} px); it has {n}")
     return m

@@ -45,19 +45,6 @@ def signed_distance(mask: Bool[np.ndarray, "H W"]) -> Float[np.ndarray, "H W"]:
     return (np.where(m > 0, 0.5 - inside, outside - 0.5)).astype(float)
 
 
-def _check_mask(mask) -> np.ndarray:
-    m = np.asarray(mask)
-    if m.ndim != 2:
-        raise WiltfitError(f"mask must have shape (H, W); got ndim {m.ndim}")
-    if m.shape[0] < 4 or m.shape[1] < 4:
-        raise WiltfitError(f"mask must be at least 4x4 px; got {m.shape}")
-    if m.dtype != bool:
-        raise WiltfitError(f"mask must be a bool array; got dtype {m.dtype}")
-    if m.sum() < 10:
-        raise WiltfitError(f"mask must contain a silhouette (>= 10 px); it has {int(m.sum())}")
-    return m
-
-
 class ViewTarget(eqx.Module):
     """One photo's silhouette and camera, in fixed-size arrays for the residual.
 
@@ -119,7 +106,9 @@ class ViewTarget(eqx.Module):
         """
         import cv2
 
-        m = _check_mask(mask)
+        from .images import check_mask
+
+        m = check_mask(mask, "mask", min_size=4, min_pixels=10)
         if not isinstance(camera, (OrthographicCamera, PinholeCamera)):
             raise WiltfitError(f"camera must be an OrthographicCamera or PinholeCamera; got {type(camera).__name__}")
         H, W = m.shape

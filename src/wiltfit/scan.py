@@ -516,7 +516,8 @@ def template_from_scan(
     from scipy import ndimage
 
     from .segmentation import segment_leaf
-    from .silhouette import Silhouette, _check_mask
+    from .images import check_mask
+    from .silhouette import Silhouette
 
     img = load_image(image)
     if name == "scan" and isinstance(image, (str, os.PathLike)):
@@ -538,7 +539,7 @@ def template_from_scan(
     if mask is None:
         leaf = segment_leaf(img, **segment_kwargs)
     else:
-        leaf = _check_mask(mask)
+        leaf = check_mask(mask, "mask", min_size=2, min_pixels=0, integers=True)
         if leaf.shape != (h, w):
             raise WiltfitError(f"mask must have the scan's shape {(h, w)}; got {leaf.shape}")
         lab, n = ndimage.label(leaf)

@@ -21,16 +21,9 @@ __all__ = ["Silhouette", "mask_iou"]
 
 
 def _check_mask(mask, name: str = "mask") -> np.ndarray:
-    a = np.asarray(mask)
-    if a.ndim != 2:
-        raise WiltfitError(f"{name} must be a 2-D (H, W) array; got ndim {a.ndim}")
-    if a.shape[0] < 2 or a.shape[1] < 2:
-        raise WiltfitError(f"{name} must be at least 2x2 px; got shape {a.shape}")
-    if a.dtype != bool:
-        if a.dtype.kind not in "iu" or not np.all((a == 0) | (a == 1)):
-            raise WiltfitError(f"{name} must be a boolean mask (or 0/1 integers); got dtype {a.dtype}")
-        a = a.astype(bool)
-    return a
+    from .images import check_mask
+
+    return check_mask(mask, name, min_size=2, min_pixels=0, integers=True)
 
 
 def mask_iou(a: Bool[np.ndarray, "H W"], b: Bool[np.ndarray, "H W"]) -> float:

@@ -48,9 +48,10 @@ def render_mask(pixels: Float[np.ndarray, "V 2"], faces, shape: tuple[int, int],
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
-    """Intersection over union of two bool masks (0 when both are empty)."""
-    u = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / u) if u else 0.0
+    """Intersection over union of two bool masks: :func:`wiltfit.silhouette.mask_iou`."""
+    from ..silhouette import mask_iou
+
+    return float(mask_iou(a, b))
 
 
 def _outline(mask: np.ndarray) -> np.ndarray:

@@ -16,7 +16,16 @@ from ._errors import WiltfitError
 from .kinematics import check_tree
 from .outline import Outline, _check_float, _check_int
 
-__all__ = ["Skeleton", "VeinSpec", "skeleton_from_veins", "pinnate", "actinodromous", "check_inside"]
+__all__ = [
+    "Skeleton",
+    "VeinSpec",
+    "skeleton_from_veins",
+    "pinnate",
+    "actinodromous",
+    "midvein_spec",
+    "joints_along",
+    "check_inside",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,6 +115,11 @@ class VeinSpec:
         Number of equal segments the vein is cut into (its joints, not counting the start).
     parent : str or None
         Name of the vein this one grows from; ``None`` only for the first vein.
+    path : (k, 2) float, optional
+        Points of a curved course between ``start`` and ``end`` (cm; e.g. a curved midvein
+        along the leaf's centreline): the joints are placed along it instead of on the straight
+        line, so that every bone (a straight segment between joints) stays on the blade (see
+        :func:`joints_along`). ``None``: the straight line.
     """
 
     name: str
@@ -113,6 +127,7 @@ class VeinSpec:
     end: tuple[float, float]
     segments: int
     parent: str | None = None
+    path: tuple[tuple[float, float], ...] | None = None
 
 
 def _point(name: str, p) -> np.ndarray:
@@ -127,6 +142,112 @@ def _point(name: str, p) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise WiltfitError(f"{name} must be finite; got {a.tolist()}")
     return a
+
+
+def _points(name: str, p) -> np.ndarray:
+    a = np.asarray(p)
+    if a.ndim != 2:
+        raise WiltfitError(f"{name} must be an array of points (k, 2) in cm; got ndim {a.ndim}")
+    if a.shape[1] != 2 or a.shape[0] < 1:
+        raise WiltfitError(f"{name} must have shape (k, 2) with k >= 1; got {a.shape}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise WiltfitError(f"{name} must hold numbers; got dtype {a.dtype}")
+    a = a.astype(float)
+    if not np.all(np.isfinite(a)):
+        raise WiltfitError(f"{name} must be finite")
+    return a
+
+
+def joints_along(
+    path: Float[np.ndarray, "k 2"], segments: int, blade=None
+) -> Float[np.ndarray, "n 2"]:
+    """``segments + 1`` points along a polyline, from its first point to its last, cm.
+
+    Without ``blade``: evenly spaced by arc length on the polyline. With ``blade`` (a shapely
+    polygon): the polyline is first replaced by as few straight pieces as keep on the blade and
+    within a small tolerance of it (0.5 % of its length, more if needed); their corners become
+    points and each piece gets a share of the segments in proportion to its length (at least
+    one), evenly spaced on it. Every straight segment between consecutive points then lies on
+    the blade: a curved midvein's bones cut no corner off the leaf (a tip curled into a hook
+    gets a joint at the bend). If the path needs more corners than ``segments`` allows, the
+    even spacing is returned.
+    """
+    segments = _check_int("segments", segments, 1)
+    path = _points("path", path)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(path, axis=0), axis=1) > 0])
+    path = path[keep]
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    total = float(arc[-1])
+    if total <= 0:
+        raise WiltfitError("a vein path has zero length")
+
+    def even(poly_pts, n):
+        sg = np.linalg.norm(np.diff(poly_pts, axis=0), axis=1)
+        ac = np.concatenate([[0.0], np.cumsum(sg)])
+        t = np.linspace(0.0, ac[-1], n + 1)
+        return np.column_stack([np.interp(t, ac, poly_pts[:, 0]), np.interp(t, ac, poly_pts[:, 1])])
+
+    if blade is None or len(path) == 2:
+        return even(path, segments)
+    grown = blade.buffer(1e-6 * total)
+    corners = None
+    for tol in total * np.array([0.005, 0.01, 0.02, 0.04]):
+        corners = _pull_string(path, grown, float(tol))
+        if len(corners) - 1 <= segments:
+            break
+    if corners is None or len(corners) - 1 > segments:
+        return even(path, segments)
+    lengths = np.linalg.norm(np.diff(corners, axis=0), axis=1)
+    share = np.maximum(1, np.floor(segments * lengths / lengths.sum()).astype(int))
+    while share.sum() > segments:  # take back from the longest pieces per segment
+        share[int(np.argmax(np.where(share > 1, lengths / share, -np.inf)))] -= 1
+    while share.sum() < segments:  # give to the pieces with the longest segments
+        share[int(np.argmax(lengths / share))] += 1
+    pts = [corners[:1]]
+    for (p, q), n in zip(zip(corners[:-1], corners[1:]), share):
+        pts.append(p + (q - p) * (np.arange(1, n + 1) / n)[:, None])
+    return np.vstack(pts)
+
+
+def _pull_string(path: np.ndarray, grown, tol: float) -> np.ndarray:
+    """Greedy simplification: from each corner, the farthest later vertex of ``path`` whose
+    chord lies in ``grown`` and passes within ``tol`` of every vertex it skips."""
+    import shapely
+
+    n = len(path)
+
+    def ok(i, j):
+        if not grown.covers(shapely.LineString([path[i], path[j]])):
+            return False
+        if j <= i + 1:
+            return True
+        p, q = path[i], path[j]
+        d = q - p
+        L = float(np.linalg.norm(d))
+        r = path[i + 1 : j] - p
+        if L == 0:
+            return bool(np.all(np.linalg.norm(r, axis=1) <= tol))
+        off = np.abs(r[:, 0] * d[1] - r[:, 1] * d[0]) / L
+        return bool(np.all(off <= tol))
+
+    out = [0]
+    i = 0
+    while i < n - 1:
+        # the farthest vertex reachable: bisect on the last one that works, stepping on
+        lo, hi = i + 1, n - 1
+        if ok(i, hi):
+            lo = hi
+        else:
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                if ok(i, mid):
+                    lo = mid
+                else:
+                    hi = mid
+        out.append(lo)
+        i = lo
+    return path[out]
 
 
 def skeleton_from_veins(
@@ -193,8 +314,14 @@ def skeleton_from_veins(
         if np.linalg.norm(end - start) <= 1e-9 * max(1.0, np.abs(end).max()):
             raise WiltfitError(f"veins[{k}] ({spec.name!r}) has zero length")
         prev = attach
-        for s in range(1, seg + 1):
-            rest.append(start + (end - start) * (s / seg))
+        if spec.path is None:
+            points = [start + (end - start) * (s / seg) for s in range(1, seg + 1)]
+        else:
+            course = _points(f"veins[{k}].path", spec.path)
+            course = np.vstack([start, course, end])
+            points = list(joints_along(course, seg, None if outline is None else outline.shapely())[1:])
+        for p in points:
+            rest.append(p)
             parent.append(prev)
             vein_of.append(k)
             prev = len(rest) - 1
@@ -247,6 +374,35 @@ def _ray_exit(poly, origin: np.ndarray, direction: np.ndarray, far: float) -> fl
     return best
 
 
+def midvein_spec(outline: Outline, segments: int) -> VeinSpec:
+    """The midvein of a skeleton for ``outline``: the straight base→tip line (the leaf frame's
+    +X axis) if it lies on the blade, else the outline's own midvein (a curved leaf, whose
+    straight chord leaves the blade: the midvein follows the leaf's centreline, and
+    :func:`joints_along` places its joints so that no bone leaves the blade)."""
+    import shapely
+
+    base, tip = outline.base, outline.tip
+    tol = 1e-6 * max(outline.length, 1e-300)
+    if outline.shapely().buffer(tol).covers(shapely.LineString([base, tip])) or len(outline.midvein) < 3:
+        return VeinSpec("midvein", tuple(base), tuple(tip), segments)
+    course = tuple(map(tuple, np.asarray(outline.midvein)[1:-1]))
+    return VeinSpec("midvein", tuple(base), tuple(tip), segments, path=course)
+
+
+def _midvein_joints(spec: VeinSpec, outline: Outline) -> np.ndarray:
+    base, end = np.asarray(spec.start, float), np.asarray(spec.end, float)
+    if spec.path is None:
+        return base + (end - base) * (np.arange(spec.segments + 1) / spec.segments)[:, None]
+    course = np.vstack([base, np.asarray(spec.path, float), end])
+    return joints_along(course, spec.segments, outline.shapely())
+
+
+def _tangent(points: np.ndarray, j: int) -> np.ndarray:
+    a, b = points[max(j - 1, 0)], points[min(j + 1, len(points) - 1)]
+    d = b - a
+    return d / np.linalg.norm(d)
+
+
 def pinnate(
     outline: Outline,
     *,
@@ -264,7 +420,8 @@ def pinnate(
     Parameters
     ----------
     outline : Outline
-        The blade; the midvein follows a straight base→tip line.
+        The blade; the midvein follows a straight base→tip line, or the outline's own midvein
+        where that line would leave the blade (a curved leaf; see :func:`midvein_spec`).
     midvein_segments : int
         Segments of the midvein (>= 1).
     secondaries_per_side : int
@@ -303,11 +460,11 @@ def pinnate(
     if rch == 1.0:
         raise WiltfitError(f"reach must be < 1; got {rch}")
     base, tip = outline.base, outline.tip
-    specs = [VeinSpec("midvein", tuple(base), tuple(tip), nm)]
+    specs = [midvein_spec(outline, nm)]
+    mid = _midvein_joints(specs[0], outline)
     poly = outline.shapely()
     far = 4.0 * (np.ptp(outline.polygon(), axis=0).max() + 1.0)
-    axis = (tip - base) / np.linalg.norm(tip - base)
-    normal = np.array([-axis[1], axis[0]])
+    chord = (tip - base) / np.linalg.norm(tip - base)
     a = np.deg2rad(ang)
     fr = [f0] if ns == 1 else list(np.linspace(f0, f1, ns))
     if ends is not None:
@@ -320,7 +477,10 @@ def pinnate(
     for i, f in enumerate(fr[:ns]):
         # snap to a midvein joint so the secondary starts exactly where it attaches
         j = max(0, min(nm, int(round(f * nm))))
-        start = base + (tip - base) * (j / nm)
+        start = mid[j]
+        # secondaries leave at their angle to the midvein where they join it
+        axis = chord if specs[0].path is None else _tangent(mid, j)
+        normal = np.array([-axis[1], axis[0]])
         for side, sgn in (("L", 1.0), ("R", -1.0)):
             if ends is not None:
                 p = e[2 * i + (0 if side == "L" else 1)]
@@ -351,7 +511,8 @@ def actinodromous(
     Parameters
     ----------
     outline : Outline
-        The blade. The first primary is the midvein (base → tip, ``segments`` segments).
+        The blade. The first primary is the midvein (base → tip, ``segments`` segments; along
+        the outline's midvein where the straight line would leave the blade).
     primaries : int
         Number of primary veins including the midvein, odd split evenly to the two sides
         (>= 1).
@@ -382,7 +543,7 @@ def actinodromous(
     if rch == 1.0:
         raise WiltfitError(f"reach must be < 1; got {rch}")
     base, tip = outline.base, outline.tip
-    specs = [VeinSpec("midvein", tuple(base), tuple(tip), seg)]
+    specs = [midvein_spec(outline, seg)]
     poly = outline.shapely()
     far = 4.0 * (np.ptp(outline.polygon(), axis=0).max() + 1.0)
     axis = (tip - base) / np.linalg.norm(tip - base)

@@ -19,10 +19,12 @@ PLIMAN_PX_PER_CM = 40.0  # scale not recorded; any value serves the pixel-space 
 
 # Hand-labelled base (petiole junction) and tip pixels, read off the photos by eye. Leaves in
 # multi-leaf images are picked by the column of their centroid. Tips that curl sideways (two
-# in these scans) are not labelled: the template's tip there is where the curl begins. The
-# ivy-like leaf's base sinus has a flat bottom about 20 px wide; the junction (143, 216) is
-# where the petiole's colour shows, 8 px (4 % of the length) from the deepest point that the
-# template takes, so that base is checked at 5 %.
+# in these scans) are not labelled: the template's tip there is where the curl begins.
+# The ivy-like leaf's base sinus has a flat bottom about 20 px wide; the junction (143, 216) is
+# where the petiole's colour shows, which the template looks for. The palmate leaf's base is a
+# flat stretch of margin 11 px (5 % of the length) wide with no petiole showing; the template
+# takes its middle, 7 px (3.2 %) from the label at its right end, so that base is checked at
+# 4 %.
 TRUTH = {
     "single_01": dict(base=(367, 1052), tip=(380, 93)),
     "single_02": dict(base=(108, 1062)),
@@ -31,8 +33,8 @@ TRUTH = {
     "four_c": dict(base=(496, 212), tip=(522, 787)),
     "four_d": dict(base=(692, 212)),
     "soybean": dict(base=(194, 536), tip=(250, 15)),
-    "lobed_ivy": dict(base=(143, 216), tip=(146, 15), base_tol=0.05),
-    "lobed_palmate": dict(base=(410, 239), tip=(395, 19)),
+    "lobed_ivy": dict(base=(143, 216), tip=(146, 15)),
+    "lobed_palmate": dict(base=(410, 239), tip=(395, 19), base_tol=0.04),
     "lobed_cordate": dict(base=(638, 238), tip=(635, 15)),
 }
 SINGLE = {

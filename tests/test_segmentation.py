@@ -7,7 +7,7 @@ from scipy import ndimage
 from conftest import PHOTOS
 from wiltfit import WiltfitError
 from wiltfit.images import load_image
-from wiltfit.segmentation import segment_components, segment_leaf
+from wiltfit.segmentation import remove_stem, segment_components, segment_leaf
 from wiltfit.silhouette import mask_iou
 
 
@@ -203,3 +203,105 @@ def test_cast_shadow_is_left_out():
     # the shadow falls below the leaf (rows 205-235 at columns 60-300 are shadowed paper)
     assert m[215:240, 60:300].mean() < 0.05
     assert m[80:170, 40:300].mean() > 0.9
+
+
+# ------------------------------------------------------------------ side views: whole leaves
+
+
+def side_view(rng, *, shape=(300, 420), background=(236, 236, 232), leaf=(45, 115, 40), shade=0.35,
+              stem=(75, 125, 55), stem_width=6.0, tip_width=2.0, blur=0.8, noise=5.0, jpeg=85, pot=None):
+    """A side view of one drooping leaf: its blade arches out and down and ends in a thin tip
+    ``tip_width`` px wide tapering to 1 px, the steep drooping part is shaded darker (by
+    ``shade``), and a stem of another width touches the base and runs off the bottom edge (or
+    into a pot). Drawn at 4x and averaged (anti-aliased), blurred, noisy, JPEG-compressed.
+
+    Returns the image, the true leaf and stem masks (pixels at least half covered) and the tip
+    pixel (u, v): the last pixel of the leaf at the free end.
+    """
+    import cv2
+
+    H, W = shape
+    ss = 4
+    s = np.linspace(0.0, 1.0, 400)
+    base = np.array([70.0, 120.0])
+    mid = np.column_stack([base[0] + 270.0 * np.sin(0.5 * np.pi * s),
+                           base[1] - 35.0 * np.sin(0.9 * np.pi * s) + 150.0 * s**2.6])
+    t = np.gradient(mid, axis=0)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    n = np.column_stack([-t[:, 1], t[:, 0]])
+    half = 26.0 * np.sin(np.pi * np.clip(s / 0.86, 0, 1)) ** 0.7 * (1.1 - 0.5 * s)
+    k = np.flatnonzero((s > 0.5) & (2 * half <= tip_width))[0]
+    half[k:] = 0.5 * np.linspace(tip_width, 1.0, len(s) - k)
+    ring = np.vstack([mid + n * half[:, None], (mid - n * half[:, None])[::-1]])
+
+    def cover(draw):
+        big = np.zeros((H * ss, W * ss), np.uint8)
+        draw(big, lambda p: np.round((np.asarray(p) + 0.5) * ss - 0.5).astype(np.int32))
+        return big.reshape(H, ss, W, ss).mean(axis=(1, 3))
+
+    cov_leaf = cover(lambda b, q: cv2.fillPoly(b, [q(ring)], 1))
+    foot = np.array([base[0] - 14.0, H + 10.0])
+    cov_stem = cover(lambda b, q: cv2.line(b, tuple(q(base - [3.0, 2.0])), tuple(q(foot)), 1, int(stem_width * ss)))
+    uu = np.arange(W)[None, :]
+    sh = 1.0 - (1.0 - shade) * np.clip((uu - (base[0] + 200.0)) / 40.0, 0, 1)
+    tex = ndimage.gaussian_filter(rng.normal(0, 1, (H, W)), 2.0)
+    tex = 1.0 + 0.12 * tex / tex.std()
+    img = np.empty((H, W, 3))
+    img[:] = background
+    img *= (1.0 - 0.1 * np.linspace(0, 1, W))[None, :, None]
+    img = img * (1 - cov_stem[..., None]) + np.asarray(stem, float) * cov_stem[..., None]
+    if pot is not None:
+        top = H - 70
+        body = np.array([[base[0] - 70, top], [base[0] + 40, top], [base[0] + 30, H + 5], [base[0] - 60, H + 5]])
+        cov_pot = cover(lambda b, q: cv2.fillPoly(b, [q(body)], 1))
+        img = img * (1 - cov_pot[..., None]) + np.asarray(pot, float) * cov_pot[..., None]
+        cov_stem = cov_stem * (1 - cov_pot)
+    img = img * (1 - cov_leaf[..., None]) + (np.asarray(leaf, float) * (sh * tex)[..., None]) * cov_leaf[..., None]
+    img = ndimage.gaussian_filter(img, (blur, blur, 0))
+    img = np.clip(np.round(img + rng.normal(0, noise, img.shape)), 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(jpeg)])
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].copy()
+    leaf_mask = cov_leaf >= 0.5
+    stem_mask = (cov_stem >= 0.5) & ~leaf_mask
+    lv, lu = np.nonzero(leaf_mask)
+    i = int(np.argmin(np.hypot(lu - mid[-1, 0], lv - mid[-1, 1])))
+    return img, leaf_mask, stem_mask, (int(lu[i]), int(lv[i]))
+
+
+SIDE = {
+    "white": dict(),
+    "grey_dark": dict(background=(150, 150, 150), leaf=(30, 80, 30), shade=0.3),
+    "blue": dict(background=(30, 70, 200)),
+    "tip_1px_jpeg75": dict(tip_width=1.0, jpeg=75, noise=7.0),
+    "tip_3px_blurred": dict(tip_width=3.0, blur=1.2),
+    "cabinet_dark": dict(background=(225, 228, 230), leaf=(35, 95, 35), shade=0.25, jpeg=80),
+    "yellowish": dict(leaf=(110, 140, 40), stem=(90, 130, 60)),
+    "pot": dict(pot=(170, 95, 60)),
+    "black_pot": dict(pot=(40, 40, 45), background=(200, 205, 210)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SIDE))
+def test_side_view_leaf_is_kept_whole_without_its_stem(case):
+    rng = np.random.default_rng(7)
+    img, leaf, stem, (tu, tv) = side_view(rng, **SIDE[case])
+    got = segment_leaf(img)
+    # measured: IoU 0.981-0.989, every tip pixel kept, all stem pixels removed
+    assert mask_iou(got, leaf) >= 0.95
+    assert got[tv, tu], "the thin tip is cut off"
+    assert got[stem].mean() <= 0.1, "the stem is kept"
+    assert ndimage.label(got, structure=np.ones((3, 3)))[1] == 1
+
+
+def test_stem_removal_is_an_option():
+    rng = np.random.default_rng(7)
+    img, leaf, stem, _ = side_view(rng)
+    kept = segment_leaf(img, remove_stem=False)
+    assert kept[stem].mean() >= 0.9
+    assert segment_leaf(img, component="all")[stem].mean() >= 0.9  # a plant keeps its stems
+    # the rule on a mask alone: the stem runs off the bottom edge, the tip ends freely
+    cut = remove_stem(kept)
+    assert cut[stem].mean() <= 0.1 and mask_iou(cut, leaf) >= 0.95
+    with pytest.raises(WiltfitError, match="remove_stem"):
+        segment_leaf(img, remove_stem="yes")
+

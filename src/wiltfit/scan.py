@@ -46,6 +46,21 @@ _LOBED_SOLIDITY = 0.88
 # An axis end is a sinus (notch) if it lies this far (fraction of the leaf length) inside the
 # convex hull.
 _SINUS_DEPTH = 0.03
+# The bottom of a sinus: the middle of the boundary stretch within this fraction of the
+# leaf's length of its deepest point.
+_SINUS_FLAT = 0.005
+# ... and a petiole stub, told by its colour, is looked for within this fraction of it.
+_SINUS_STUB = 0.03
+# Petiole colour: an end whose greenness is below _BROWN of the blade's is brown or woody; the
+# other end must be green (at least _GREEN of the blade's) for the rule to decide.
+_BROWN = 0.3
+_GREEN = 0.4
+# A stalk at an end that turns by at least _CURLED_DEG is a curled tip, if the stalk at the
+# other end turns by less than _STRAIGHT_DEG.
+_CURLED_DEG = 60.0
+_STRAIGHT_DEG = 40.0
+# The tip: the middle of the boundary stretch within this fraction of the farthest distance.
+_TIP_RUN = 0.01
 
 
 @dataclass(frozen=True, eq=False)
@@ -234,11 +249,21 @@ def find_base_tip(
     base_end = None
     if max(depth) > _SINUS_DEPTH and min(depth) < 0.5 * max(depth):
         end = contour[ip] if depth[0] > depth[1] else contour[im]
-        # the bottom of the notch: the deepest boundary point near where the axis meets it
+        # The bottom of the notch, near where the axis meets it: the middle of the stretch of
+        # boundary within _SINUS_FLAT of the deepest point (a sinus often has a
+        # flat bottom, where the single deepest point wanders with the pixels).
         near = np.flatnonzero(np.linalg.norm(contour - end, axis=1) < 0.1 * length_sym)
         d_near = _hull_depth(contour[near], hull)
-        base_end = contour[near[int(np.argmax(d_near))]]
+        deep = near[d_near >= d_near.max() - _SINUS_FLAT * length_sym]
+        base_end = _middle_of_run(contour, deep, near[int(np.argmax(d_near))])
         info["rule"] = "sinus"
+        if image is not None:
+            # A petiole stub in the sinus shows by its colour: the junction is there.
+            low = near[d_near >= d_near.max() - _SINUS_STUB * length_sym]
+            stub = _least_green(image, mask, contour[low], max(2.0, 0.02 * length_sym))
+            if stub is not None:
+                base_end = stub
+                info["rule"] = "sinus (petiole)"
     else:
         c = pts.mean(axis=0)
         evals, evecs = np.linalg.eigh(np.cov((pts - c).T))
@@ -254,11 +279,20 @@ def find_base_tip(
             blade_g = float(np.median(g[mask]))
             g_end = [float(np.median(g[v[k], u[k]])) for k in sel]
             info["green_ends"] = g_end
-            if blade_g > 0 and abs(g_end[0] - g_end[1]) > 0.15 * blade_g:
+            # One end brown or woody, the other green: a petiole. (Two brown ends are a
+            # petiole and a dried tip; a merely paler end is glare or a lesion.)
+            lo_g, hi_g = sorted(g_end)
+            if blade_g > 0 and lo_g < _BROWN * blade_g and hi_g >= _GREEN * blade_g:
                 decided = int(np.argmin(g_end))
                 info["rule"] = "petiole colour"
         if decided is None:
-            area = [np.count_nonzero(s > hi - 0.15 * length), np.count_nonzero(s < lo + 0.15 * length)]
+            turn = [_stalk_turn(mask, e) for e in ends]
+            info["stalk_turn_deg"] = turn
+            if None not in turn and max(turn) >= _CURLED_DEG and min(turn) < _STRAIGHT_DEG:
+                decided = int(np.argmin(turn))
+                info["rule"] = "curled tip"
+        if decided is None:
+            area = [np.count_nonzero(s > hi - 0.25 * length), np.count_nonzero(s < lo + 0.25 * length)]
             info["end_area"] = area
             decided = int(np.argmax(area))
             info["rule"] = "blunt"
@@ -271,11 +305,11 @@ def find_base_tip(
     opened = ndimage.binary_opening(np.pad(mask, pad), structure=_disk(r))[pad:-pad, pad:-pad]
     thin = mask & ~opened
     lab, n = ndimage.label(thin)
-    length_all = float(np.ptp(pts @ (d_sym if info["rule"] == "sinus" else d)))
+    length_all = float(np.ptp(pts @ (d_sym if info["rule"].startswith("sinus") else d)))
     petiole = np.zeros_like(mask)
     blade = mask
     base = base_end
-    if n and info["rule"] != "sinus":
+    if n and not info["rule"].startswith("sinus"):
         dist = np.hypot(u - base_end[0], v - base_end[1])
         near = (dist < 0.05 * length_all) & thin[v, u]
         if near.any():
@@ -296,10 +330,143 @@ def find_base_tip(
                     base = np.array([cu.mean(), cv.mean()])
     bcont = Silhouette(blade).contours[0]
     base = bcont[int(np.argmin(np.linalg.norm(bcont - base, axis=1)))]
-    tip = _visible_tip(bcont, base, 0.5)
+    if info["rule"].startswith("sinus"):
+        tip = _visible_tip(bcont, base, 0.5)
+    elif info["rule"] == "blunt":
+        # No petiole, no curl, base and tip told apart by shape alone: the leaf is nearly
+        # symmetric, and its tip is where the mirror axis leaves the blade (on a rounded tip
+        # the farthest point wanders with the pixels).
+        ep, em = _axis_ends(bcont, c_sym, d_sym, band=max(2.0, 0.02 * length_sym))
+        tip = bcont[ep] if np.linalg.norm(bcont[ep] - base) > np.linalg.norm(bcont[em] - base) else bcont[em]
+    else:
+        tip = _far_tip(blade, bcont, base)
     info["petiole"] = petiole
     info["blade"] = blade
     return base, tip, info
+
+
+def _least_green(image, mask, points, radius: float):
+    """Of boundary ``points``, the one whose neighbourhood on the leaf (within ``radius`` px)
+    is least green, if it is clearly less green (below _BROWN... _GREEN of the blade) than the
+    blade: a petiole stub; else None."""
+    from .segmentation import green_index
+
+    g = green_index(image)
+    blade_g = float(np.median(g[mask]))
+    if blade_g <= 0 or len(points) == 0:
+        return None
+    r = int(np.ceil(radius))
+    h, w = mask.shape
+    score = []
+    for p in points:
+        u, v = int(round(p[0])), int(round(p[1]))
+        sl = (slice(max(0, v - r), min(h, v + r + 1)), slice(max(0, u - r), min(w, u + r + 1)))
+        on = mask[sl]
+        score.append(float(np.median(g[sl][on])) if on.any() else np.inf)
+    score = np.asarray(score)
+    i = int(np.argmin(score))
+    if score[i] >= 0.5 * blade_g:
+        return None
+    # the middle of the points as little green as that
+    low = np.flatnonzero(score <= score[i] + 0.1 * blade_g)
+    return points[low[int(np.argmin(np.abs(low - np.median(low))))]]
+
+
+def _middle_of_run(contour: np.ndarray, idx: np.ndarray, seed: int) -> np.ndarray:
+    """The middle (by arc length) of the run of consecutive contour indices in ``idx`` that
+    holds ``seed`` (the contour is a closed ring)."""
+    n = len(contour)
+    keep = np.zeros(n, bool)
+    keep[idx] = True
+    lo = hi = seed
+    while keep[(lo - 1) % n] and (seed - lo) < n:
+        lo -= 1
+    while keep[(hi + 1) % n] and (hi - seed) < n:
+        hi += 1
+    run = contour[np.arange(lo, hi + 1) % n]
+    seg = np.linalg.norm(np.diff(run, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    return run[int(np.argmin(np.abs(arc - 0.5 * arc[-1])))]
+
+
+def _coarse(mask: np.ndarray, size: int) -> tuple[np.ndarray, int, tuple[int, int]]:
+    """The mask's bounding box in blocks of ``step`` x ``step`` px (a block is on if any of
+    its pixels is, so thin parts stay connected), at most ``size`` blocks across; with the step
+    and the box's corner ``(u0, v0)``."""
+    v, u = np.nonzero(mask)
+    v0, u0 = int(v.min()), int(u.min())
+    sub = mask[v0 : v.max() + 1, u0 : u.max() + 1]
+    step = max(1, int(np.ceil(max(sub.shape) / size)))
+    sub = np.pad(sub, ((0, (-sub.shape[0]) % step), (0, (-sub.shape[1]) % step)))
+    small = sub.reshape(sub.shape[0] // step, step, sub.shape[1] // step, step).any(axis=(1, 3))
+    return small, step, (u0, v0)
+
+
+def _far_tip(blade: np.ndarray, contour: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """The leaf's physical tip: the end of the blade farthest from the base along paths inside
+    it (a tip that curls sideways, a drip tip dried into a hook, is followed to its end; the
+    midvein then follows the leaf's centreline, not a straight line).
+
+    Of the boundary points within 1 % of the greatest such distance, the middle of their
+    stretch is taken: on a rounded tip the single farthest point wanders with the pixels.
+    """
+    from skimage.graph import MCP_Geometric
+
+    # work at up to ~400 px across: the tip needs a few pixels, not every one
+    small, step, (u0, v0) = _coarse(blade, 400)
+    b = np.floor((np.asarray(base) - [u0, v0]) / step).astype(int)
+    sv, su = np.nonzero(small)
+    i = int(np.argmin(np.hypot(su - b[0], sv - b[1])))
+    g, _ = MCP_Geometric(np.where(small, 1.0, np.inf)).find_costs([(sv[i], su[i])])
+    g = np.where(small & np.isfinite(g), g, -1.0)
+    # each boundary point takes the distance of its cell (or the nearest cell on the blade)
+    cu = np.clip(np.floor((contour[:, 0] - u0) / step).astype(int), 0, small.shape[1] - 1)
+    cv = np.clip(np.floor((contour[:, 1] - v0) / step).astype(int), 0, small.shape[0] - 1)
+    gc = g[cv, cu]
+    if np.all(gc < 0):
+        return contour[int(np.argmax(np.linalg.norm(contour - base, axis=1)))]
+    seed = int(np.argmax(gc))
+    near = np.flatnonzero(gc >= (1.0 - _TIP_RUN) * gc[seed])
+    return _middle_of_run(contour, near, seed)
+
+
+def _stalk_turn(mask: np.ndarray, end: np.ndarray) -> float | None:
+    """How far (degrees) the thin stalk at an end of the leaf turns between where it leaves
+    the blade and where it ends; None if there is no stalk at least 3 of its widths long.
+
+    A petiole is straight; a drip tip dried or curled into a hook turns by 60 degrees or more.
+    """
+    from scipy import ndimage
+    from skimage.graph import MCP_Geometric
+
+    edt = ndimage.distance_transform_edt(mask)
+    r = max(2, int(round(0.1 * float(edt.max()))))
+    opened = ndimage.binary_opening(np.pad(mask, r + 1), structure=_disk(r))[r + 1 : -r - 1, r + 1 : -r - 1]
+    thin = mask & ~opened
+    lab, n = ndimage.label(thin, structure=np.ones((3, 3), bool))
+    if n == 0:
+        return None
+    e = tuple(np.round(np.asarray(end)[::-1]).astype(int))
+    gap, (iv, iu) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
+    if gap[e] > 3.0:
+        return None
+    part = lab == lab[iv[e], iu[e]]
+    start = ndimage.binary_dilation(mask & ~thin, structure=np.ones((3, 3), bool)) & part
+    if not start.any():
+        return None
+    cost = np.where(part, 1.0, np.inf)
+    mcp = MCP_Geometric(cost)
+    g, _ = mcp.find_costs(np.argwhere(start))
+    g = np.where(part & np.isfinite(g), g, -1.0)
+    far = np.unravel_index(int(np.argmax(g)), g.shape)
+    width = 2.0 * float(np.median(edt[part]))
+    if g[far] < 3.0 * width:
+        return None
+    path = np.array(mcp.traceback(far), float)
+    k = max(2, len(path) // 3)
+    a, b = path[k] - path[0], path[-1] - path[-1 - k]
+    cos = a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-9)
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def _visible_tip(contour: np.ndarray, base: np.ndarray, margin: float = 1.5) -> np.ndarray:
@@ -536,6 +703,8 @@ def template_from_scan(
     base = _check_pixel(base, "base", h, w)
     tip = _check_pixel(tip, "tip", h, w)
     if mask is None:
+        # The petiole stays in the mask: find_base_tip cuts it off at the base and keeps it.
+        segment_kwargs.setdefault("remove_stem", False)
         leaf = segment_leaf(img, **segment_kwargs)
     else:
         leaf = _check_mask(mask)
@@ -576,7 +745,7 @@ def template_from_scan(
         solidity = float(blade.sum()) / max(
             float(shapely.convex_hull(shapely.MultiPoint(cont)).area), 1.0
         )
-        lobed = solidity < _LOBED_SOLIDITY or info.get("rule") == "sinus"
+        lobed = solidity < _LOBED_SOLIDITY or info.get("rule", "").startswith("sinus")
         venation = "actinodromous" if lobed else "pinnate"
 
     vkw: dict = {}

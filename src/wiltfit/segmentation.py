@@ -4,11 +4,17 @@ The default (``method="auto"``) thresholds a chromatic greenness index — Lab c
 green hue range divided by lightness, so a pale green tint on a bright cabinet backdrop scores low
 while a dark green leaf in shadow still scores high — with Otsu's method and a floor. Where the
 image border is a uniform backdrop (paper, cloth, a painted board), pixels far in colour from that
-backdrop are added, which recovers glossy highlights, lesions and non-green tissue. Grey cast
-shadows, white or black pots, blue carriers and black cabinet frames have no green chroma and are
-left out. The mask is then cleaned up (opening, small specks removed, holes filled) and one
-component (or all of them) is kept. Optional GrabCut refinement (OpenCV) snaps the boundary to
-colour edges.
+backdrop are added, which recovers glossy highlights, lesions, non-green tissue and dark or
+shaded parts whose green is lost in noise. Grey cast shadows, white or black pots, blue carriers
+and black cabinet frames have no green chroma and are left out.
+
+The mask keeps the leaf whole: a strict core (above the thresholds, opened and rid of specks and
+frame strips) is grown into a permissive mask connected to it (hysteresis, pixels touching at a
+corner connected), so no opening erases a thin part; thin parts (a tapering tip 1-3 px wide) are
+taken at a fainter level still and followed to their very end; on a uniform backdrop the edge is
+put where the contrast reaches about half the nearby leaf's. Holes are filled and one component
+(or all of them) is kept. A stem or petiole attached to a single leaf is cut off by width
+(:func:`remove_stem`). Optional GrabCut refinement (OpenCV) snaps the boundary to colour edges.
 
 All functions take ``(H, W, 3)`` uint8 RGB images and return ``(H, W)`` bool masks; pixel
 ``(u, v) = (column, row)``.
@@ -17,6 +23,7 @@ All functions take ``(H, W, 3)`` uint8 RGB images and return ``(H, W)`` bool mas
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from jaxtyping import Bool, Float, UInt8
@@ -30,6 +37,7 @@ __all__ = [
     "green_index",
     "excess_green",
     "background_distance",
+    "remove_stem",
     "METHODS",
 ]
 
@@ -39,13 +47,37 @@ METHODS = ("auto", "green", "exg", "lab", "background")
 # not the greener half of the backdrop. Values are in the units of each index.
 _FLOOR = {"green": 12.0, "exg": 0.06, "lab": 6.0, "background": 18.0}
 # A border ring counts as a uniform backdrop if its colours spread less than this (Lab ΔE, the
-# of the distance to their median).
+# 75th percentile of the distance to their median).
 _UNIFORM_BORDER_DE = 22.0
 # On a uniform backdrop, off-backdrop pixels touching green tissue are added to the greenness
-# mask unless they would grow it by more than this fraction.
+# mask unless those of them in solid pieces (5 px wide or more) would grow it by more than this
+# fraction.
 _MAX_BACKGROUND_GAIN = 0.15
 # Holes up to this fraction of their component's (filled) area are filled.
 _MAX_HOLE_FRACTION = 0.1
+# Hysteresis: pixels whose greenness exceeds this fraction of Otsu's threshold are leaf where
+# they connect to pixels above it (never below what the backdrop itself reaches).
+_LOW_FRACTION = 0.6
+# Thin parts (under about 5 px wide) are taken where the backdrop distance exceeds this fraction
+# of its threshold.
+_FAR_FRACTION = 0.6
+# A thin part at least _TIP_MIN_LENGTH px long (a tip, not a tooth of the margin) is followed at
+# its end, up to _FOLLOW_STEPS px, into pixels above this fraction of the threshold: the last
+# pixels of a tapering tip are blurred into the backdrop.
+_FAINT_FRACTION = 0.35
+_FOLLOW_STEPS = 10
+_TIP_MIN_LENGTH = 10.0
+# On a uniform backdrop, a leaf pixel reaches at least this fraction of the nearby leaf's
+# contrast with it (about half covered).
+_EDGE_FRACTION = 0.45
+# Stems (see remove_stem): at most this fraction of the blade's thickness where they run off
+# the image or into a pot, at least this many of their widths long, followed along their
+# skeleton while they turn by less than this (degrees).
+_STEM_MAX_WIDTH = 0.5
+_STEM_MIN_ELONGATION = 4.0
+_STEM_MAX_TURN_DEG = 35.0
+# Pixels touching diagonally are connected: a tip one pixel wide often runs diagonally.
+_EIGHT = np.ones((3, 3), bool)
 
 
 def _lab(image: np.ndarray) -> np.ndarray:
@@ -141,35 +173,121 @@ def _otsu(values: np.ndarray, floor: float) -> float:
     return max(float(threshold_otsu(v)), floor)
 
 
-def _raw_mask(image, method, background) -> np.ndarray:
-    if method == "green":
-        return _green_mask(image)
-    if method == "exg":
+@dataclass(frozen=True)
+class _Levels:
+    """Foreground at three levels of confidence, each within the next.
+
+    ``core``: what the index is sure of (above Otsu's threshold). ``grow``: what is likely
+    (weakly green rims, dim or glossy parts, a shaded part, thin parts blurred into the
+    backdrop), kept where it connects to a solid part of ``core``. ``faint``: barely
+    foreground, used only to follow a thin tip to its very end; ``score`` ranks those pixels
+    (the index in units of its threshold). ``contrast``: on a uniform backdrop, the colour
+    distance from it, to put the leaf's edge at half contrast; ``unlike``, what clearly differs
+    from it (leaf, stems, pots: where a stem may end); and ``thin``, a level between ``grow``
+    and ``faint`` taken only where it adds thin parts (under about 5 px wide) to the mask.
+    """
+
+    core: np.ndarray
+    grow: np.ndarray
+    faint: np.ndarray
+    score: np.ndarray
+    contrast: np.ndarray | None = None
+    unlike: np.ndarray | None = None
+    thin: np.ndarray | None = None
+
+
+def _backdrop_level(values: np.ndarray, sure: np.ndarray) -> float:
+    """What the backdrop itself reaches on an index: its 99th percentile on the image border
+    (leaving out pixels that are surely foreground). A permissive threshold below it would let
+    the mask percolate through the backdrop's noise."""
+    ring = _border_ring(*values.shape) & ~sure
+    return float(np.percentile(values[ring], 99)) if ring.any() else 0.0
+
+
+def _raw_mask(image, method, background) -> _Levels:
+    if method in ("green", "auto"):
+        idx = green_index(image)
+        high = _otsu(idx, _FLOOR["green"])
+        floor = 0.85 * _FLOOR["green"]
+    elif method == "exg":
         idx = excess_green(image)
-        return idx > _otsu(idx, _FLOOR["exg"])
-    if method == "lab":
+        high = _otsu(idx, _FLOOR["exg"])
+        floor = _FLOOR["exg"]
+    elif method == "lab":
         idx = -_lab(image)[..., 1]
-        return idx > _otsu(idx, _FLOOR["lab"])
-    if method == "background":
-        dist, _ = background_distance(image, background)
-        return dist > _otsu(dist, _FLOOR["background"])
-    # auto
-    mask = _green_mask(image)
-    dist, spread = background_distance(image, background)
-    if background is not None or spread < _UNIFORM_BORDER_DE:
-        # Uniform backdrop: anything clearly unlike it is foreground too, but only where it
-        # touches green tissue (lesions, glossy highlights), not dust or the scanner lid edge.
-        # A cast shadow is the backdrop's colour, somewhat darker: unlike it in lightness only
-        # (ΔE below 30, lightness 0.4-0.95 of the backdrop's). Darker grey or brown tissue
-        # (a petiole) is kept.
-        cd, ratio = _shadow_invariant_distance(image, background)
-        shadow = (cd < 8.0) & (ratio > 0.4) & (ratio < 0.95) & (dist < 30.0)
-        far = (dist > _otsu(dist, _FLOOR["background"])) & ~shadow
-        grown = _keep_touching(mask | far, mask)
-        # A large gain is not leaf margin or lesions but soil, a pot or a tray around a plant.
-        if grown.sum() <= (1.0 + _MAX_BACKGROUND_GAIN) * mask.sum():
-            mask = grown
-    return mask
+        high = _otsu(idx, _FLOOR["lab"])
+        floor = _FLOOR["lab"]
+    else:
+        idx = background_distance(image, background)[0]
+        high = _otsu(idx, _FLOOR["background"])
+        floor = _FLOOR["background"]
+    core = idx > high
+    noise = _backdrop_level(idx, core)
+    if method in ("green", "auto"):
+        grow = idx > min(high, max(_LOW_FRACTION * high, floor, noise))
+    else:
+        grow = core
+    faint = idx > min(high, max(_FAINT_FRACTION * high, 0.6 * floor, noise))
+    score = idx / high
+    if method == "auto":
+        dist, spread = background_distance(image, background)
+        if background is not None or spread < _UNIFORM_BORDER_DE:
+            # Uniform backdrop: anything clearly unlike it is foreground too, but only where it
+            # touches green tissue (lesions, glossy highlights, a dark shaded part whose colour
+            # is lost in noise), not dust or the scanner lid edge. A cast shadow is the
+            # backdrop's colour, somewhat darker: unlike it in lightness only (ΔE below 30,
+            # lightness 0.4-0.95 of the backdrop's). Darker grey or brown tissue (a petiole) is
+            # kept, and so is a shadow-coloured part only a few pixels wide: a shadow is as
+            # broad as what casts it, but a dark leaf tip blurred into a grey backdrop looks
+            # just like one.
+            cd, ratio = _shadow_invariant_distance(image, background)
+            shadow = (cd < 8.0) & (ratio > 0.4) & (ratio < 0.95) & (dist < 30.0)
+            shadow = _keep_touching(shadow, _opening_edt(shadow, 3.0))
+            t = _otsu(dist, _FLOOR["background"])
+            noise = _backdrop_level(dist, core | (dist > t))
+            far = (dist > t) & ~shadow
+            # thin parts (a tip blurred into the backdrop) may be fainter
+            thin = (dist > min(t, max(_FAR_FRACTION * t, noise))) & ~shadow
+            green = _keep_touching(grow, core)
+            grown = _keep_touching(grow | far, core)
+            # A large gain is not leaf margin or lesions but soil, a pot or a tray around a
+            # plant. Thin additions (a stem, a dark tip: nowhere 5 px wide) do not count: a
+            # stem is cut off later, by width.
+            extra = grown & ~green
+            thick = _keep_touching(extra, _opening_edt(extra, 2.5))
+            if thick.sum() > _MAX_BACKGROUND_GAIN * green.sum():
+                grown &= ~thick
+            # A deep cast shadow right at the leaf's edge is dark grey, darker than the
+            # shadow rule allows: a band of such pixels hugging the leaf is shadow, whereas
+            # a dark tip sticks out from it.
+            grown &= ~_shadow_bands(grown & ~green, green, (cd < 8.0) & (ratio < 0.95))
+            grow = grow | grown
+            # Far from the backdrop's colour and joined to green tissue: a leaf part so dark or
+            # shaded that its green is lost (it may seed the cleanup).
+            core = core | (grown & (dist > 2.0 * t))
+            faint = faint | ((dist > min(t, max(_FAINT_FRACTION * t, noise))) & ~shadow)
+            score = np.maximum(score, np.where(shadow, 0.0, dist / t))
+            return _Levels(
+                core, grow | core, faint | grow | core, score, dist, far, thin | grow | core
+            )
+    return _Levels(core, grow | core, faint | grow | core, score)
+
+
+def _shadow_bands(extra: np.ndarray, green: np.ndarray, greyish: np.ndarray) -> np.ndarray:
+    """The parts of ``extra`` (8-connected) that are mostly backdrop-coloured (``greyish``)
+    and mostly within 3 px of ``green``: shadow bands along a leaf's edge."""
+    from scipy import ndimage
+
+    lab, n = ndimage.label(extra, structure=_EIGHT)
+    if n == 0:
+        return extra
+    hug = ndimage.distance_transform_edt(~green) <= 3.0
+    idx = np.arange(1, n + 1)
+    f_hug = ndimage.mean(hug, lab, idx)
+    f_grey = ndimage.mean(greyish, lab, idx)
+    bad = np.zeros(n + 1, bool)
+    bad[1:] = (np.asarray(f_hug) > 0.6) & (np.asarray(f_grey) > 0.5)
+    return bad[lab]
 
 
 def _shadow_invariant_distance(image, background=None) -> tuple[np.ndarray, np.ndarray]:
@@ -190,26 +308,12 @@ def _shadow_invariant_distance(image, background=None) -> tuple[np.ndarray, np.n
     return np.hypot(da, db), scale
 
 
-def _green_mask(image) -> np.ndarray:
-    """Greenness above Otsu's threshold, grown by hysteresis into weakly green pixels.
-
-    The hysteresis recovers glossy or dim parts of a leaf (a specular sheen on a dark leaf scores
-    about half of the leaf) that touch clearly green tissue, without taking in an isolated green
-    cast elsewhere on the backdrop.
-    """
-    from skimage.filters import apply_hysteresis_threshold
-
-    idx = green_index(image)
-    high = _otsu(idx, _FLOOR["green"])
-    low = max(0.6 * high, 0.85 * _FLOOR["green"])
-    return apply_hysteresis_threshold(idx, low, high)
-
-
 def _keep_touching(mask: np.ndarray, core: np.ndarray) -> np.ndarray:
-    """Components of ``mask`` that contain a pixel of ``core``."""
+    """Components of ``mask`` (8-connected) that contain a pixel of ``core``: the
+    reconstruction of ``mask`` by dilation from ``core``."""
     from scipy import ndimage
 
-    lab, n = ndimage.label(mask)
+    lab, n = ndimage.label(mask, structure=_EIGHT)
     if n == 0:
         return mask
     hit = np.zeros(n + 1, bool)
@@ -236,7 +340,7 @@ def _fill_holes(mask: np.ndarray, max_fraction: float) -> np.ndarray:
     if not holes.any():
         return mask
     hl, nh = ndimage.label(holes)
-    fl, _ = ndimage.label(filled)
+    fl, _ = ndimage.label(filled, structure=_EIGHT)
     hole_area = np.bincount(hl.ravel(), minlength=nh + 1)
     comp_area = np.bincount(fl.ravel())
     # The component of the filled mask each hole lies in (any of its pixels will do).
@@ -247,33 +351,310 @@ def _fill_holes(mask: np.ndarray, max_fraction: float) -> np.ndarray:
 
 
 def _clean(
-    mask: np.ndarray,
+    levels: _Levels,
     *,
     open_radius: int,
     min_area: int,
     fill_holes: bool,
     min_thickness: float = 0.0,
 ) -> np.ndarray:
+    """Specks and strips removed from the core; what of the rest connects to it kept.
+
+    The opening and the size and thickness tests act on the strict core only, where they remove
+    specks, dust and frame edges; the result is the reconstruction of ``grow`` from the
+    surviving core (every 8-connected part of ``grow`` that holds some of it), so thin parts of
+    a leaf attached to its blade (a tapering tip one pixel wide, a narrow edge-on part) are kept
+    whole rather than erased by the opening. Thin parts are then followed at their ends into
+    barely foreground pixels (:func:`_follow_thin_ends`).
+    """
     from scipy import ndimage
 
+    seed = levels.core
     if open_radius > 0:
-        mask = ndimage.binary_opening(mask, structure=_disk(open_radius))
+        seed = ndimage.binary_opening(seed, structure=_disk(open_radius))
     if min_area > 0 or min_thickness > 0:
-        lab, n = ndimage.label(mask)
+        lab, n = ndimage.label(seed)
         if n:
             sizes = np.bincount(lab.ravel(), minlength=n + 1)
             keep = sizes >= min_area
             if min_thickness > 0:
                 # Thin strips on their own are edges of the cabinet frame or of a tray, not
                 # plant: a leaf fragment is thicker than its petiole ever is.
-                edt = ndimage.distance_transform_edt(mask)
+                edt = ndimage.distance_transform_edt(seed)
                 thick = ndimage.maximum(edt, lab, np.arange(n + 1))
                 keep &= 2.0 * np.asarray(thick) - 1.0 >= min_thickness
             keep[0] = False
-            mask = keep[lab]
+            seed = keep[lab]
+    mask = _keep_touching(levels.grow | seed, seed)
+    if levels.thin is not None:
+        low = _keep_touching(levels.thin | mask, mask)
+        mask = mask | (low & ~_opening_edt(low, 2.0))
+    if levels.contrast is not None:
+        mask = _half_contrast(mask, levels.contrast, seed)
+    mask = _follow_thin_ends(mask, levels.faint, levels.score, _FOLLOW_STEPS)
     if fill_holes:
         mask = _fill_holes(mask, _MAX_HOLE_FRACTION)
     return mask
+
+
+def _half_contrast(mask: np.ndarray, contrast: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Trim the rim of ``mask`` to where the contrast reaches a fraction of the nearby leaf's.
+
+    A global threshold puts the edge of a dark (high-contrast) part outside the leaf and that
+    of a pale or shaded part inside it; a pixel is leaf if its colour distance from the backdrop
+    is at least ``_EDGE_FRACTION`` of the largest nearby (within 4 px) on the leaf, i.e. it is
+    at least about half covered. A thin tip's own (blurred) contrast sets its level.
+    """
+    from scipy import ndimage
+
+    c = ndimage.uniform_filter(contrast, 3)
+    near = ndimage.maximum_filter(np.where(mask, c, 0.0), size=9)
+    keep = mask & (contrast >= _EDGE_FRACTION * near)
+    return _keep_touching(keep, seed & keep)
+
+
+def _opening_edt(mask: np.ndarray, r: float) -> np.ndarray:
+    """Morphological opening by a Euclidean disk of radius ``r`` px, through two distance
+    transforms (exact, and fast for any radius): the pixels of ``mask`` covered by a disk of
+    radius ``r`` that fits inside it."""
+    from scipy import ndimage
+
+    inner = ndimage.distance_transform_edt(np.pad(mask, 1)) > r
+    return (ndimage.distance_transform_edt(~inner) <= r)[1:-1, 1:-1] & mask
+
+
+def _follow_thin_ends(mask: np.ndarray, faint: np.ndarray, score: np.ndarray, steps: int) -> np.ndarray:
+    """Extend the thin parts of ``mask`` at their ends into barely foreground pixels.
+
+    A tip 1-3 px wide fades into the backdrop over its last pixels (blur, JPEG chroma
+    subsampling) and falls below the main threshold there. From thin parts (under about 4 px
+    wide) at least ``_TIP_MIN_LENGTH`` long, not the teeth of a serrate margin, a ``faint``
+    pixel is added where it touches the part with at most two pixels (it continues a line's end
+    rather than lying along its flank) and scores highest among such pixels next to it (the
+    line's middle, not its blurred sides); ``steps`` times over. A tip is never followed into
+    another piece of the mask.
+    """
+    from scipy import ndimage
+
+    thin = mask & ~_opening_edt(mask, 2.0)
+    lab, n = ndimage.label(thin, structure=_EIGHT)
+    if n == 0:
+        return mask
+    long = np.zeros(n + 1, bool)
+    for k, sl in enumerate(ndimage.find_objects(lab), start=1):
+        long[k] = np.hypot(sl[0].stop - sl[0].start, sl[1].stop - sl[1].start) >= _TIP_MIN_LENGTH
+    thin = long[lab]
+    if not thin.any():
+        return mask
+    mask = mask.copy()
+    piece, _ = ndimage.label(mask, structure=_EIGHT)
+    top = np.iinfo(piece.dtype).max
+
+    def one_piece(add):
+        # new pixels next to a single piece (counting the other new pixels) take its label
+        hi = ndimage.maximum_filter(piece, size=3)
+        lo = ndimage.minimum_filter(np.where(piece > 0, piece, top), size=3)
+        return add & (hi == lo), hi
+
+    for _ in range(steps):
+        nb = ndimage.convolve(mask.astype(np.int8), _EIGHT.astype(np.int8), mode="constant")
+        near = ndimage.binary_dilation(thin, structure=_EIGHT)
+        add = faint & ~mask & near & (nb >= 1) & (nb <= 2)
+        add, hi = one_piece(add)
+        s = np.where(add, score, -np.inf)
+        add &= s >= ndimage.maximum_filter(s, size=3)
+        if not add.any():
+            break
+        piece[add] = hi[add]
+        ok, _ = one_piece(add)
+        piece[add & ~ok] = 0
+        mask |= ok
+        thin |= ok
+    return mask
+
+
+def _remove_stem(
+    mask: Bool[np.ndarray, "H W"],
+    *,
+    box: tuple[int, int, int, int] | None = None,
+    obstacles: Bool[np.ndarray, "H W"] | None = None,
+) -> Bool[np.ndarray, "H W"]:
+    """Remove a stem or petiole attached to a leaf's mask; keep the blade and its thin tip.
+
+    The rule, on widths from the distance transform: a stem *leads away* from the leaf, to the
+    image border (or the edge of ``box``) or into an obstacle (a pot, a tray: ``obstacles``,
+    pixels that are neither leaf nor backdrop), and is *thin* there: where the mask meets the
+    border or an obstacle with a width ``w`` of at most half the blade's greatest thickness,
+    that is a stem's foot. The stem is then every pixel reached from its foot through parts of
+    the mask narrower than about ``1.5 w`` (where no disk of radius ``0.75 w + 1`` fits): it is
+    followed up to where the leaf grows wider than the stem, so the blade and its base stay.
+    It is removed if it is long (its length from the foot at least 4 times ``w``). Of what
+    remains, the largest 8-connected piece is returned.
+
+    A thin part that ends freely in front of the backdrop is the leaf's tip (or a lobe, a
+    tooth) and stays, however thin: it is reached from a foot only through the blade, which is
+    wider.
+
+    Limits: a stem that ends in front of the backdrop inside the image (nothing found where it
+    ends) stays, and so does a short stub (under 4 widths). A stem more than half as thick as
+    the blade (a leaf seen edge-on over its whole length) is not told apart from it. Where the
+    leaf itself is narrower than 1.5 times the stem next to the stem's junction (an edge-on
+    blade's base), those pixels go with the stem. A tip that runs off the image border, or
+    into a pot, is taken for a stem. If the stem would take more than half the mask, the mask
+    is returned unchanged: blade and attachment cannot be told apart.
+
+    Parameters
+    ----------
+    mask : (H, W) bool
+        One leaf, possibly with its stem.
+    box : (u0, v0, u1, v1), optional
+        The region the mask was segmented in (px, end exclusive); its edges count as the image
+        border. Default the whole image.
+    obstacles : (H, W) bool, optional
+        Objects in front of or below the leaf (a pot, a tray) that a stem may run into.
+
+    Returns
+    -------
+    (H, W) bool
+        The leaf without its stem.
+    """
+    from scipy import ndimage
+
+    from .silhouette import _check_mask
+
+    mask = _check_mask(mask)
+    h, w = mask.shape
+    if obstacles is not None:
+        obstacles = _check_mask(obstacles, "obstacles")
+        if obstacles.shape != mask.shape:
+            raise WiltfitError(f"obstacles must have the mask's shape {mask.shape}; got {obstacles.shape}")
+    if not mask.any():
+        return mask
+    u0, v0, u1, v1 = (0, 0, w, h) if box is None else _check_roi(box, h, w)
+    sub = mask[v0:v1, u0:u1]
+    # Unpadded: the distance to the background inside the box, so a stem cut by the border
+    # keeps its width there.
+    edt = ndimage.distance_transform_edt(sub)
+    thickness = 2.0 * float(edt.max())
+    band = np.zeros_like(sub)
+    band[:2] = band[-2:] = True
+    band[:, :2] = band[:, -2:] = True
+    feet = sub & band
+    if obstacles is not None:
+        near = ndimage.binary_dilation(obstacles[v0:v1, u0:u1] & ~sub, structure=_EIGHT, iterations=2)
+        feet |= sub & near
+    lab, n = ndimage.label(feet, structure=_EIGHT)
+    skeleton = None
+    stem = np.zeros_like(sub)
+    for k in range(1, n + 1):
+        foot = lab == k
+        if stem[foot].all():
+            continue
+        # the stem's width: the thickest it gets within a few px of its foot
+        reach = ndimage.binary_dilation(foot, structure=_EIGHT, iterations=3, mask=sub)
+        width = 2.0 * float(edt[reach].max())
+        if width > _STEM_MAX_WIDTH * thickness:
+            continue
+        if skeleton is None:
+            from skimage.morphology import skeletonize
+
+            skeleton = skeletonize(sub)
+        start = skeleton & ndimage.binary_dilation(
+            foot, structure=_EIGHT, iterations=int(np.ceil(0.5 * width)) + 3, mask=sub
+        )
+        line, length = _trace_stem(skeleton, 2.0 * edt, start, width)
+        if length < _STEM_MIN_ELONGATION * max(width, 1.0):
+            continue
+        part = sub & (ndimage.distance_transform_edt(~line) <= 0.5 * width + 1.5)
+        part &= ~_opening_edt(sub, 0.75 * width + 1.0)
+        part |= foot
+        if part.sum() <= 0.5 * sub.sum():
+            stem |= part
+    if not stem.any():
+        return mask
+    out = np.zeros_like(mask)
+    out[v0:v1, u0:u1] = sub & ~stem
+    lab, n = ndimage.label(out, structure=_EIGHT)
+    if n == 0:
+        return mask
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    return lab == int(np.argmax(sizes))
+
+
+remove_stem = _remove_stem
+
+
+def _obstacles(unlike: np.ndarray, leaf: np.ndarray) -> np.ndarray:
+    """Where a stem may end: solid objects unlike the backdrop that are not the leaf (a pot, a
+    tray). An object counts if it is more than 2 px from the leaf, somewhere at least as thick
+    as the leaf's blade (and 7 px) and holds at least a quarter of the leaf's area, so that
+    neither the leaf's own blurred rim nor the stem or petiole behind it counts (the leaf's
+    base touches its petiole)."""
+    from scipy import ndimage
+
+    other = unlike & ~leaf
+    apart = other & ~ndimage.binary_dilation(leaf, structure=_EIGHT, iterations=2)
+    half = float(ndimage.distance_transform_edt(leaf).max())
+    solid = _keep_touching(apart, _opening_edt(apart, max(3.0, half)))
+    lab, n = ndimage.label(solid, structure=_EIGHT)
+    if n:
+        big = np.bincount(lab.ravel()) >= 0.25 * leaf.sum()
+        big[0] = False
+        solid = big[lab]
+    return ndimage.binary_dilation(solid, structure=_EIGHT, iterations=3, mask=other)
+
+
+def _trace_stem(skeleton: np.ndarray, widths: np.ndarray, start: np.ndarray, width: float):
+    """Follow a stem along the mask's skeleton from ``start``: the skeleton pixels reached
+    without the width growing past 1.4 times the stem's or the line turning by more than
+    ``_STEM_MAX_TURN_DEG`` (over a few stem widths). Returns them and the longest path length
+    (px).
+
+    Where the stem meets the blade, the blade grows wider than the stem, or (a leaf seen
+    edge-on, no wider than its petiole) the line turns off the stem's straight course.
+    """
+    from collections import deque
+
+    h, w = skeleton.shape
+    k = max(3, int(round(width)))
+    cos_max = np.cos(np.radians(_STEM_MAX_TURN_DEG))
+    parent: dict[tuple[int, int], tuple[int, int] | None] = {}
+    depth: dict[tuple[int, int], float] = {}
+    queue = deque()
+    for p in map(tuple, np.argwhere(start)):
+        parent[p], depth[p] = None, 0.0
+        queue.append(p)
+
+    def back(p, n):
+        for _ in range(n):
+            q = parent[p]
+            if q is None:
+                return None
+            p = q
+        return p
+
+    traced = np.zeros_like(skeleton)
+    while queue:
+        p = queue.popleft()
+        traced[p] = True
+        a, b = back(p, k), back(p, 3 * k)
+        for dv in (-1, 0, 1):
+            for du in (-1, 0, 1):
+                q = (p[0] + dv, p[1] + du)
+                if (dv == du == 0) or not (0 <= q[0] < h and 0 <= q[1] < w):
+                    continue
+                if not skeleton[q] or q in parent or widths[q] > 1.4 * width:
+                    continue
+                if b is not None:
+                    ref = np.subtract(p, b)
+                    step = np.subtract(q, a)
+                    if ref @ step < cos_max * np.linalg.norm(ref) * np.linalg.norm(step):
+                        continue
+                parent[q] = p
+                depth[q] = depth[p] + float(np.hypot(dv, du))
+                queue.append(q)
+    return traced, max(depth.values(), default=0.0)
 
 
 def _grabcut(image: np.ndarray, mask: np.ndarray, iterations: int) -> np.ndarray:
@@ -334,7 +715,7 @@ def _foreground(
     box = (0, 0, w, h) if roi is None else _check_roi(roi, h, w)
     u0, v0, u1, v1 = box
     sub = image[v0:v1, u0:u1]
-    raw = _raw_mask(sub, method, background)
+    levels = _raw_mask(sub, method, background)
     side = min(sub.shape[:2])
     r = max(1, round(side / 400)) if open_radius is None else int(open_radius)
     if min_area is None:
@@ -342,13 +723,19 @@ def _foreground(
     else:
         amin = int(min_area)
     tmin = max(4.0, 0.008 * side)
-    mask = _clean(raw, open_radius=r, min_area=amin, fill_holes=fill_holes, min_thickness=tmin)
+    mask = _clean(levels, open_radius=r, min_area=amin, fill_holes=fill_holes, min_thickness=tmin)
     if grabcut:
-        mask = _grabcut(sub, mask, grabcut_iterations)
-        mask = _clean(mask, open_radius=r, min_area=amin, fill_holes=fill_holes, min_thickness=tmin)
+        cut = _grabcut(sub, mask, grabcut_iterations)
+        mask = _clean(
+            _Levels(cut, cut, cut, cut.astype(float)), open_radius=r, min_area=amin, fill_holes=fill_holes, min_thickness=tmin
+        )
     full = np.zeros((h, w), bool)
     full[v0:v1, u0:u1] = mask
-    return image, full
+    unlike = None
+    if levels.unlike is not None:
+        unlike = np.zeros((h, w), bool)
+        unlike[v0:v1, u0:u1] = levels.unlike
+    return image, full, unlike
 
 
 def segment_components(
@@ -363,6 +750,7 @@ def segment_components(
     min_area: int | float | None = None,
     min_fraction: float = 0.05,
     fill_holes: bool = True,
+    remove_stem: bool = False,
 ) -> list[Bool[np.ndarray, "H W"]]:
     """The separate leaves (foreground components) of an image, largest first.
 
@@ -382,17 +770,23 @@ def segment_components(
     grabcut : bool
         Refine the boundary with OpenCV's GrabCut (slower; snaps to colour edges).
     open_radius : int, optional
-        Radius (px) of the morphological opening that removes specks and thin noise; default
-        scales with the image (1 px per 400 px of the shorter side).
+        Radius (px) of the morphological opening that removes specks and thin noise from the
+        strict core of the mask; default scales with the image (1 px per 400 px of the shorter
+        side). Thin parts attached to the leaf (a tip 1 px wide) are not opened away: they come
+        back from the permissive level connected to the core.
     min_area : int, optional
-        Components smaller than this (px) are dropped during cleanup; default 0.02 % of the image.
-        So are components nowhere thicker than 0.8 % of the image's shorter side (at least 4 px):
-        frame edges and tray rims, not leaves.
+        Core pieces smaller than this (px) are dropped during cleanup; default 0.02 % of the
+        image. So are pieces nowhere thicker than 0.8 % of the image's shorter side (at least
+        4 px): frame edges and tray rims, not leaves.
     min_fraction : float
         Components smaller than this fraction of the largest one are not returned.
     fill_holes : bool
         Fill holes (insect damage, lesions, specular spots) inside each component; holes larger
         than a tenth of the component (soil between rosette leaves) stay open.
+    remove_stem : bool
+        Cut stems and petioles off each component (:func:`remove_stem`). Off by default: the
+        leaves of a scan keep their petioles, which :func:`wiltfit.scan.find_base_tip` uses to
+        find the base.
 
     Returns
     -------
@@ -406,7 +800,7 @@ def segment_components(
     """
     from scipy import ndimage
 
-    _, mask = _foreground(
+    _, mask, _ = _foreground(
         image,
         method=method,
         background=background,
@@ -417,14 +811,17 @@ def segment_components(
         min_area=min_area,
         fill_holes=fill_holes,
     )
-    lab, n = ndimage.label(mask)
+    lab, n = ndimage.label(mask, structure=_EIGHT)
     if n == 0:
         return []
-    sizes = np.bincount(lab.ravel(), minlength=n + 1)
-    sizes[0] = 0
-    order = np.argsort(sizes)[::-1]
+    comps = [lab == k for k in range(1, n + 1)]
+    if remove_stem:
+        box = None if roi is None else _check_roi(roi, *mask.shape)
+        comps = [_remove_stem(c, box=box) for c in comps]
+    sizes = np.array([int(c.sum()) for c in comps])
+    order = np.argsort(sizes, kind="stable")[::-1]
     big = sizes[order[0]]
-    return [lab == k for k in order if sizes[k] > 0 and sizes[k] >= min_fraction * big]
+    return [comps[k] for k in order if sizes[k] > 0 and sizes[k] >= min_fraction * big]
 
 
 def segment_leaf(
@@ -440,6 +837,7 @@ def segment_leaf(
     open_radius: int | None = None,
     min_area: int | float | None = None,
     fill_holes: bool = True,
+    remove_stem: bool | None = None,
 ) -> Bool[np.ndarray, "H W"]:
     """Mask of the leaf (or plant) in an image.
 
@@ -457,6 +855,11 @@ def segment_leaf(
         stems may break into pieces).
     grabcut_iterations : int
         GrabCut iterations when ``grabcut`` is set.
+    remove_stem : bool, optional
+        Cut a stem or petiole off the leaf (:func:`remove_stem`; a thin, long attachment that
+        runs off to the image border or is uniform and blunt; the leaf's own thin tip stays).
+        Default: on for a single leaf (``component="largest"`` or a ``seed``), the silhouette a
+        fit compares a blade with; off for ``component="all"`` (a plant keeps its stems).
 
     Returns
     -------
@@ -476,7 +879,7 @@ def segment_leaf(
     h, w = img.shape[:2]
     if seed is not None:
         su, sv = _check_point(seed, "seed", h, w)
-    _, mask = _foreground(
+    _, mask, unlike = _foreground(
         img,
         method=method,
         background=background,
@@ -492,16 +895,26 @@ def segment_leaf(
             f"no leaf found in the image (method {method!r}); try another method, a background "
             "colour, an roi, or check the photo"
         )
-    lab, n = ndimage.label(mask)
+    if remove_stem is None:
+        remove_stem = seed is not None or component == "largest"
+    elif not isinstance(remove_stem, (bool, np.bool_)):
+        raise WiltfitError(f"remove_stem must be True, False or None; got {remove_stem!r}")
+    lab, n = ndimage.label(mask, structure=_EIGHT)
     if seed is not None:
         r, c = min(int(round(sv)), h - 1), min(int(round(su)), w - 1)
         k = lab[r, c]
         if k == 0:  # just off the leaf: the nearest component
             _, (iv, iu) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
             k = lab[iv[r, c], iu[r, c]]
-        return lab == k
-    if component == "all":
+        leaf = lab == k
+    elif component == "all":
         return mask
-    sizes = np.bincount(lab.ravel(), minlength=n + 1)
-    sizes[0] = 0
-    return lab == int(np.argmax(sizes))
+    else:
+        sizes = np.bincount(lab.ravel(), minlength=n + 1)
+        sizes[0] = 0
+        leaf = lab == int(np.argmax(sizes))
+    if remove_stem:
+        box = (0, 0, w, h) if roi is None else _check_roi(roi, h, w)
+        obstacles = None if unlike is None else _obstacles(unlike, leaf)
+        leaf = _remove_stem(leaf, box=box, obstacles=obstacles)
+    return leaf

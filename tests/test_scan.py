@@ -18,8 +18,9 @@ A4_PX_PER_CM = 823 / 21.0
 PLIMAN_PX_PER_CM = 40.0  # scale not recorded; any value serves the pixel-space checks
 
 # Hand-labelled base (petiole junction) and tip pixels, read off the photos by eye. Leaves in
-# multi-leaf images are picked by the column of their centroid. Tips that curl sideways (two
-# in these scans) are not labelled: the template's tip there is where the curl begins.
+# multi-leaf images are picked by the column of their centroid. Two tips curl sideways: the
+# dried drip tip of single_02 is a hook, four_d's tip bends; they are labelled at the end of
+# the curl, which the template follows (its midvein then runs along the leaf's centreline).
 # The ivy-like leaf's base sinus has a flat bottom about 20 px wide; the junction (143, 216) is
 # where the petiole's colour shows, which the template looks for. The palmate leaf's base is a
 # flat stretch of margin 11 px (5 % of the length) wide with no petiole showing; the template
@@ -27,11 +28,11 @@ PLIMAN_PX_PER_CM = 40.0  # scale not recorded; any value serves the pixel-space 
 # 4 %.
 TRUTH = {
     "single_01": dict(base=(367, 1052), tip=(380, 93)),
-    "single_02": dict(base=(108, 1062)),
+    "single_02": dict(base=(108, 1062), tip=(725, 154)),
     "four_a": dict(base=(76, 200), tip=(88, 776)),
     "four_b": dict(base=(271, 163), tip=(334, 792)),
     "four_c": dict(base=(496, 212), tip=(522, 787)),
-    "four_d": dict(base=(692, 212)),
+    "four_d": dict(base=(692, 212), tip=(690, 869)),
     "soybean": dict(base=(194, 536), tip=(250, 15)),
     "lobed_ivy": dict(base=(143, 216), tip=(146, 15)),
     "lobed_palmate": dict(base=(410, 239), tip=(395, 19), base_tol=0.04),

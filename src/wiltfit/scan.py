@@ -4,7 +4,8 @@
 :class:`~wiltfit.outline.Outline` in the leaf frame: the leaf is segmented, its base and tip are
 found (or given as pixels), the petiole is cut off at the base, the boundary is split at base and
 tip into the two boundary curves and resampled into feature points, a midvein is traced midway
-between them, and a venation type is chosen.
+between them (or along the blade's centreline where the leaf curves), and a venation type is
+chosen.
 
 Frames. A flat scan looks along −Z: image right is +X and image *up* is +Y, so a scan pixel
 ``(u, v)`` maps to view coordinates ``(u, −v) / px_per_cm`` (cm). The leaf frame is that view
@@ -13,14 +14,18 @@ leaf's left (+Y) is then the side that lies counter-clockwise of the base→tip 
 view, i.e. on the left of an observer looking along the midvein from base to tip at the scan.
 
 How the base and tip are found (:func:`find_base_tip`). If an end of the leaf's mirror-symmetry
-axis sits in a notch, the base is the bottom of that sinus (cordate and lobed leaves). Otherwise,
-of the two ends of the principal axis, the base is the end that is clearly less green (a brown
-or woody petiole), else the end holding more of the leaf's area (tips are acute or acuminate
-more often than bases). A petiole there is cut off and the base put where it met the blade. The
-tip is the blade's point farthest from the base that the base sees in a straight line (the
-midvein runs straight from base to tip). This works on the shipped scans with elongated,
-cordate and lobed leaves; it can pick the wrong end of an elliptic leaf whose base is not
-browner or broader than its tip — pass ``base=`` and ``tip=`` there.
+axis sits in a notch, the base is the bottom of that sinus (cordate and lobed leaves; where a
+petiole stub shows by its colour, there). Otherwise, of the two ends of the principal axis, the
+base is the end that is brown or woody while the other is green (a petiole), else the end whose
+thin stalk is straight while the other's curls (a drip tip dried or curled into a hook), else the
+end holding more of the leaf's area (tips are acute or acuminate more often than bases). A
+petiole there is cut off and the base put where it met the blade. The tip is the physical end
+of the blade: the point farthest from the base along paths inside it, so a curled tip is
+followed to its end; for a nearly symmetric leaf told apart by shape alone, where the mirror
+axis leaves the blade. Where the straight base→tip chord would leave the blade (a curved leaf),
+the midvein follows the blade's centreline. This works on the shipped scans (elongated,
+cordate and lobed leaves, at any turn); it can pick the wrong end of an elliptic leaf whose
+base is not browner or broader than its tip — pass ``base=`` and ``tip=`` there.
 """
 
 from __future__ import annotations
@@ -209,16 +214,27 @@ def find_base_tip(
     Rules, in order (see also the module docstring):
 
     1. **sinus** — if one end of the mirror-symmetry axis sits in a notch (more than 3 % of the
-       leaf's length inside the convex hull), that is the base (cordate and lobed leaves).
+       leaf's length inside the convex hull), that is the base (cordate and lobed leaves): the
+       middle of the notch's (often flat) bottom, or, where a petiole stub shows by its colour
+       near the bottom, the stub (rule ``"sinus (petiole)"``).
     2. **petiole colour** (needs ``image``) — otherwise the ends of the principal axis are
-       compared: the end whose last 3 % is clearly less green than the blade (by over 15 % of
-       the blade's greenness) carries the brown or woody petiole and is the base.
-    3. **blunt** — otherwise the end whose last 15 % holds more of the leaf's area is the base
+       compared: if the last 3 % of one is brown or woody (greenness below 0.3 of the blade's)
+       while the other is green (above 0.4 of it), the brown end carries the petiole and is the
+       base. Two brown ends (a petiole and a dried tip) or a merely paler end (glare, a lesion)
+       do not decide.
+    3. **curled tip** — otherwise, if both ends carry a thin stalk (at least 3 of its widths
+       long) and one turns by 60 degrees or more while the other turns by less than 40, the
+       curled one is a drip tip dried or curled into a hook, and the other end is the base.
+    4. **blunt** — otherwise the end whose last 25 % holds more of the leaf's area is the base
        (tips are acute or acuminate more often than bases).
 
     A petiole at the base (the thin stalk an opening at a tenth of the blade's width removes) is
-    cut off, and the base is where it met the blade. The tip is the blade's boundary point
-    farthest from the base.
+    cut off, and the base is where it met the blade. The tip is the physical end of the blade:
+    the boundary point farthest from the base along paths inside the blade (the middle of the
+    boundary within 1 % of that distance), so that a curled tip is followed to its end; after
+    rule 4 (a nearly symmetric leaf, its ends told apart by shape alone; a rounded tip's
+    farthest point wanders with the pixels) it is where the mirror axis leaves the blade, and
+    after rule 1 the farthest point the base sees in a straight line.
 
     Returns
     -------
@@ -570,9 +586,70 @@ def _midvein(left: np.ndarray, right: np.ndarray, length: float, m: int, poly) -
     return mid
 
 
-def _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name):
+def _centreline(blade: np.ndarray, frame: "_Frame", m: int, poly) -> np.ndarray:
+    """``m`` midvein points (cm, leaf frame) along the blade's centreline from base to tip.
+
+    The path of least cost through the mask from the base to the tip, where a pixel costs
+    the inverse square of its distance to the margin (so the path keeps to the middle of the
+    blade), smoothed as far as it stays on the blade ``poly``, then resampled with
+    :func:`wiltfit.venation.joints_along` so that no straight piece cuts a corner of the blade.
+    """
+    import shapely
+    from scipy import ndimage
+    from skimage.graph import MCP_Geometric
+
+    from .venation import joints_along
+
+    small, step, (u0, v0) = _coarse(blade, 500)
+    lab, n = ndimage.label(small, structure=np.ones((3, 3), bool))
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    small = lab == int(np.argmax(sizes))
+    edt = ndimage.distance_transform_edt(small)
+    cost = np.where(small, 1.0 / (edt + 0.5) ** 2, np.inf)
+    sv, su = np.nonzero(small)
+    cells = np.column_stack([su * step + u0, sv * step + v0]).astype(float) + 0.5 * (step - 1)
+
+    def cell(p):
+        i = int(np.argmin(np.linalg.norm(cells - p, axis=1)))
+        return (int(sv[i]), int(su[i]))
+
+    a, b = cell(frame.base_px), cell(frame.tip_px)
+    mcp = MCP_Geometric(cost)
+    mcp.find_costs([a], [b])
+    path = np.array(mcp.traceback(b), float)[:, ::-1] * step + [u0, v0] + 0.5 * (step - 1)
+    path = np.vstack([frame.base_px, path, frame.tip_px])
+    xy = frame.pixel_to_leaf(path)
+    xy[0], xy[-1] = (0.0, 0.0), (float(np.linalg.norm(frame.pixel_to_leaf(frame.tip_px)[0])), 0.0)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 0])
+    xy = xy[keep]
+    grown = poly.buffer(1e-6 * max(float(np.ptp(xy, axis=0).max()), 1e-300))
+    best = xy
+    # smooth the pixel staircase, ends fixed, as much as the blade allows
+    for width in (9, 5, 3):
+        if len(xy) <= width:
+            continue
+        k = np.ones(width) / width
+        sm = xy.copy()
+        for axis in (0, 1):
+            padded = np.concatenate([np.full(width // 2, xy[0, axis]), xy[:, axis], np.full(width // 2, xy[-1, axis])])
+            sm[:, axis] = np.convolve(padded, k, mode="valid")
+        sm[0], sm[-1] = xy[0], xy[-1]
+        if grown.covers(shapely.LineString(sm)):
+            best = sm
+            break
+    pts = joints_along(best, m - 1, poly)
+    pts[0], pts[-1] = xy[0], xy[-1]
+    return pts
+
+
+def _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name, blade=None):
     """Split a counter-clockwise boundary ring (px) at base ``ib`` and tip ``it`` into an
-    :class:`Outline` in the leaf frame (cm); returns it with the base and tip pixels."""
+    :class:`Outline` in the leaf frame (cm); returns it with the base and tip pixels.
+
+    The midvein runs midway across the blade at each station along the base→tip chord; where
+    that leaves the blade (a curved leaf, a tip curled into a hook), it follows the centreline
+    of the ``blade`` mask instead (:func:`_centreline`)."""
     import shapely
 
     base_px, tip_px = cont[ib].copy(), cont[it].copy()
@@ -600,6 +677,8 @@ def _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name):
         if poly.geom_type != "Polygon":
             poly = max(getattr(poly, "geoms", [poly]), key=lambda g: g.area)
     mid = _midvein(left, right, length, midvein_points, poly)
+    if blade is not None and not poly.buffer(1e-6 * length).covers(shapely.LineString(mid)):
+        mid = _centreline(blade, frame, midvein_points, poly)
     outline = Outline(left, right, mid, name=name)
     try:
         outline.validate()
@@ -719,37 +798,39 @@ def template_from_scan(
     if leaf.sum() < 50:
         raise WiltfitError(f"the leaf in the scan has only {int(leaf.sum())} px; too small")
 
-    auto_base, _, info = find_base_tip(leaf, img)
+    auto_base, auto_tip, info = find_base_tip(leaf, img)
     blade = info["blade"] if base is None else leaf
     petiole = info["petiole"] if base is None else np.zeros_like(leaf)
     cont = Silhouette(blade).contours[0]
     if base is None:
         base = auto_base
     ib = int(np.argmin(np.linalg.norm(cont - base, axis=1)))
-    if tip is not None:
-        candidates = [tip]
-    else:
-        # The straight midvein must stay on the blade once the boundary is resampled into
-        # feature points: try the farthest visible tip with growing margins.
-        candidates = [_visible_tip(cont, cont[ib], margin) for margin in (0.5, 1.5, 3.0)]
-    for k, cand in enumerate(candidates):
-        it = int(np.argmin(np.linalg.norm(cont - cand, axis=1)))
-        if ib == it or np.linalg.norm(cont[it] - cont[ib]) < 2.0:
-            raise WiltfitError("base and tip fall on the same point of the leaf boundary")
-        outline, base_px, tip_px = _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name)
-        straight = shapely.LineString([outline.base, outline.tip])
-        if k == len(candidates) - 1 or outline.shapely().buffer(1e-6 * outline.length).covers(straight):
-            break
+    if tip is None:
+        # The physical tip (a curled tip followed to its end; the midvein follows the leaf's
+        # centreline where the straight chord would leave the blade).
+        tip = auto_tip if base is auto_base else _far_tip(blade, cont, cont[ib])
+    it = int(np.argmin(np.linalg.norm(cont - tip, axis=1)))
+    if ib == it or np.linalg.norm(cont[it] - cont[ib]) < 2.0:
+        raise WiltfitError("base and tip fall on the same point of the leaf boundary")
+    outline, base_px, tip_px = _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name, blade)
 
+    vkw: dict = {}
     if venation is None:
         solidity = float(blade.sum()) / max(
             float(shapely.convex_hull(shapely.MultiPoint(cont)).area), 1.0
         )
         lobed = solidity < _LOBED_SOLIDITY or info.get("rule", "").startswith("sinus")
         venation = "actinodromous" if lobed else "pinnate"
-
-    vkw: dict = {}
-    if venation == "actinodromous":
+        if lobed:
+            ends = _lateral_ends(outline, per_side=2)
+            if ends is None:
+                # Primaries radiate from the base; if the base sees no lateral part of the
+                # blade (a pointed base; a ragged margin lowered the solidity), the leaf is
+                # pinnate.
+                venation = "pinnate"
+            else:
+                vkw = {"primaries": len(ends) + 1, "ends": ends}
+    elif venation == "actinodromous":
         ends = _lateral_ends(outline, per_side=2)
         if ends is not None:
             vkw = {"primaries": len(ends) + 1, "ends": ends}

@@ -73,7 +73,7 @@ _EDGE_FRACTION = 0.45
 # Stems (see remove_stem): at most this fraction of the blade's thickness where they run off
 # the image or into a pot, at least this many of their widths long, followed along their
 # skeleton while they turn by less than this (degrees).
-_STEM_MAX_WIDTH = 0.5
+_STEM_MAX_WIDTH = 0.75
 _STEM_MIN_ELONGATION = 4.0
 _STEM_MAX_TURN_DEG = 35.0
 # Pixels touching diagonally are connected: a tip one pixel wide often runs diagonally.
@@ -204,7 +204,30 @@ def _backdrop_level(values: np.ndarray, sure: np.ndarray) -> float:
     return float(np.percentile(values[ring], 99)) if ring.any() else 0.0
 
 
+def _line_mean(values: np.ndarray, length: int) -> np.ndarray:
+    """The largest mean of ``values`` along a straight line of ``length`` px through each
+    pixel, over 8 directions: high on a thin line (however faint its pixels are on their own),
+    low on scattered specks."""
+    import cv2
+
+    c = length // 2
+    v = values.astype(np.float32)
+    out = np.full(values.shape, -np.inf, np.float32)
+    for k in range(8):
+        a = np.pi * k / 8
+        kernel = np.zeros((length, length), np.float32)
+        dx, dy = c * np.cos(a), c * np.sin(a)
+        p0 = (int(round(c - dx)), int(round(c - dy)))
+        p1 = (int(round(c + dx)), int(round(c + dy)))
+        cv2.line(kernel, p0, p1, 1.0, 1)
+        kernel /= kernel.sum()
+        out = np.maximum(out, cv2.filter2D(v, -1, kernel, borderType=cv2.BORDER_REFLECT))
+    return out
+
+
 def _raw_mask(image, method, background) -> _Levels:
+    from scipy import ndimage
+
     if method in ("green", "auto"):
         idx = green_index(image)
         high = _otsu(idx, _FLOOR["green"])
@@ -224,7 +247,13 @@ def _raw_mask(image, method, background) -> _Levels:
     core = idx > high
     noise = _backdrop_level(idx, core)
     if method in ("green", "auto"):
-        grow = idx > min(high, max(_LOW_FRACTION * high, floor, noise))
+        low = min(high, max(_LOW_FRACTION * high, floor, noise))
+        grow = idx > low
+        # Weakly green pixels count next to clearly green ones (a leaf's rim) or along a line
+        # of them (a faint thin tip), not as a sparse net of noise specks over a brownish
+        # stem or a tinted backdrop.
+        near = ndimage.distance_transform_edt(~core) <= 2.0
+        grow &= near | (_line_mean(idx, 7) > low)
     else:
         grow = core
     faint = idx > min(high, max(_FAINT_FRACTION * high, 0.6 * floor, noise))
@@ -484,7 +513,7 @@ def _remove_stem(
     The rule, on widths from the distance transform: a stem *leads away* from the leaf, to the
     image border (or the edge of ``box``) or into an obstacle (a pot, a tray: ``obstacles``,
     pixels that are neither leaf nor backdrop), and is *thin* there: where the mask meets the
-    border or an obstacle with a width ``w`` of at most half the blade's greatest thickness,
+    border or an obstacle with a width ``w`` of at most 3/4 of the blade's greatest thickness,
     that is a stem's foot. The stem is then every pixel reached from its foot through parts of
     the mask narrower than about ``1.5 w`` (where no disk of radius ``0.75 w + 1`` fits): it is
     followed up to where the leaf grows wider than the stem, so the blade and its base stay.
@@ -496,12 +525,12 @@ def _remove_stem(
     wider.
 
     Limits: a stem that ends in front of the backdrop inside the image (nothing found where it
-    ends) stays, and so does a short stub (under 4 widths). A stem more than half as thick as
+    ends) stays, and so does a short stub (under 4 widths). A stem more than 3/4 as thick as
     the blade (a leaf seen edge-on over its whole length) is not told apart from it. Where the
     leaf itself is narrower than 1.5 times the stem next to the stem's junction (an edge-on
     blade's base), those pixels go with the stem. A tip that runs off the image border, or
-    into a pot, is taken for a stem. If the stem would take more than half the mask, the mask
-    is returned unchanged: blade and attachment cannot be told apart.
+    into a pot, is taken for a stem. A stem that would take the blade's thickest point or
+    leave less than a fifth of the mask stays: blade and attachment cannot be told apart.
 
     Parameters
     ----------
@@ -536,6 +565,7 @@ def _remove_stem(
     # keeps its width there.
     edt = ndimage.distance_transform_edt(sub)
     thickness = 2.0 * float(edt.max())
+    thickest = np.unravel_index(int(np.argmax(edt)), edt.shape)
     band = np.zeros_like(sub)
     band[:2] = band[-2:] = True
     band[:, :2] = band[:, -2:] = True
@@ -568,7 +598,8 @@ def _remove_stem(
         part = sub & (ndimage.distance_transform_edt(~line) <= 0.5 * width + 1.5)
         part &= ~_opening_edt(sub, 0.75 * width + 1.0)
         part |= foot
-        if part.sum() <= 0.5 * sub.sum():
+        # The blade survives: its thickest point, and a fifth of the mask at least.
+        if not part[thickest] and (sub & ~(stem | part)).sum() >= 0.2 * sub.sum():
             stem |= part
     if not stem.any():
         return mask

@@ -352,13 +352,29 @@ def find_base_tip(
         # No petiole, no curl, base and tip told apart by shape alone: the leaf is nearly
         # symmetric, and its tip is where the mirror axis leaves the blade (on a rounded tip
         # the farthest point wanders with the pixels).
-        ep, em = _axis_ends(bcont, c_sym, d_sym, band=max(2.0, 0.02 * length_sym))
-        tip = bcont[ep] if np.linalg.norm(bcont[ep] - base) > np.linalg.norm(bcont[em] - base) else bcont[em]
+        tip = _axis_exit(bcont, c_sym, d_sym, base)
     else:
         tip = _far_tip(blade, bcont, base)
     info["petiole"] = petiole
     info["blade"] = blade
     return base, tip, info
+
+
+def _axis_exit(contour: np.ndarray, c: np.ndarray, d: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """Where the axis through ``c`` along ``d`` first leaves the blade on the side away from
+    ``base`` (the contour point nearest that crossing): a stray protrusion beyond it or a notch
+    in a rounded end does not move it far."""
+    import shapely
+
+    d = np.asarray(d, float) * (1.0 if (np.asarray(c) - base) @ d >= 0 else -1.0)
+    far = 2.0 * float(np.ptp(contour, axis=0).max())
+    ray = shapely.LineString([c, c + far * d])
+    hit = ray.intersection(shapely.LinearRing(contour))
+    pts = np.array([g.coords[0] for g in getattr(hit, "geoms", [hit]) if not g.is_empty and g.geom_type == "Point"])
+    if len(pts) == 0:
+        return contour[int(np.argmax((contour - c) @ d))]
+    first = pts[int(np.argmin(np.linalg.norm(pts - c, axis=1)))]
+    return contour[int(np.argmin(np.linalg.norm(contour - first, axis=1)))]
 
 
 def _least_green(image, mask, points, radius: float):

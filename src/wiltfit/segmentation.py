@@ -283,9 +283,10 @@ def _raw_mask(image, method, background) -> _Levels:
             # plant. Thin additions (a stem, a dark tip: nowhere 5 px wide) do not count: a
             # stem is cut off later, by width.
             extra = grown & ~green
-            thick = _keep_touching(extra, _opening_edt(extra, 2.5))
+            thick = _opening_edt(extra, 2.5)
             if thick.sum() > _MAX_BACKGROUND_GAIN * green.sum():
-                grown &= ~thick
+                # the solid pieces and their rims go; a thin part (a dried tip) stays
+                grown &= ~ndimage.binary_dilation(thick, structure=_EIGHT, iterations=2, mask=extra)
             # A deep cast shadow right at the leaf's edge is dark grey, darker than the
             # shadow rule allows: a band of such pixels hugging the leaf is shadow, whereas
             # a dark tip sticks out from it.
@@ -304,18 +305,19 @@ def _raw_mask(image, method, background) -> _Levels:
 
 def _shadow_bands(extra: np.ndarray, green: np.ndarray, greyish: np.ndarray) -> np.ndarray:
     """The parts of ``extra`` (8-connected) that are mostly backdrop-coloured (``greyish``)
-    and mostly within 3 px of ``green``: shadow bands along a leaf's edge."""
+    and lie along ``green`` (at least 40 % of their pixels touch it): shadow bands along a
+    leaf's edge. A dark tip touches the leaf only where it grows from it."""
     from scipy import ndimage
 
     lab, n = ndimage.label(extra, structure=_EIGHT)
     if n == 0:
         return extra
-    hug = ndimage.distance_transform_edt(~green) <= 3.0
+    touch = ndimage.binary_dilation(green, structure=_EIGHT)
     idx = np.arange(1, n + 1)
-    f_hug = ndimage.mean(hug, lab, idx)
+    f_touch = ndimage.mean(touch, lab, idx)
     f_grey = ndimage.mean(greyish, lab, idx)
     bad = np.zeros(n + 1, bool)
-    bad[1:] = (np.asarray(f_hug) > 0.6) & (np.asarray(f_grey) > 0.5)
+    bad[1:] = (np.asarray(f_touch) >= 0.4) & (np.asarray(f_grey) > 0.5)
     return bad[lab]
 
 

@@ -60,10 +60,10 @@ _SINUS_STUB = 0.03
 # other end must be green (at least _GREEN of the blade's) for the rule to decide.
 _BROWN = 0.3
 _GREEN = 0.4
-# A stalk at an end that turns by at least _CURLED_DEG is a curled tip, if the stalk at the
-# other end turns by less than _STRAIGHT_DEG.
+# A stalk at an end that ends at least _CURLED_DEG off the leaf's axis is a curled tip, if the
+# stalk at the other end ends at least _CURL_MARGIN_DEG closer to it.
 _CURLED_DEG = 60.0
-_STRAIGHT_DEG = 40.0
+_CURL_MARGIN_DEG = 40.0
 # The tip: the middle of the boundary stretch within this fraction of the farthest distance.
 _TIP_RUN = 0.01
 
@@ -223,8 +223,9 @@ def find_base_tip(
        base. Two brown ends (a petiole and a dried tip) or a merely paler end (glare, a lesion)
        do not decide.
     3. **curled tip** — otherwise, if both ends carry a thin stalk (at least 3 of its widths
-       long) and one turns by 60 degrees or more while the other turns by less than 40, the
-       curled one is a drip tip dried or curled into a hook, and the other end is the base.
+       long) and one ends 60 degrees or more off the leaf's axis, at least 40 degrees more
+       than the other, the curled one is a drip tip dried or curled into a hook, and the other
+       end is the base.
     4. **blunt** — otherwise the end whose last 25 % holds more of the leaf's area is the base
        (tips are acute or acuminate more often than bases).
 
@@ -302,9 +303,9 @@ def find_base_tip(
                 decided = int(np.argmin(g_end))
                 info["rule"] = "petiole colour"
         if decided is None:
-            turn = [_stalk_turn(mask, e) for e in ends]
+            turn = [_stalk_turn(mask, e, sgn * d) for e, sgn in zip(ends, (1.0, -1.0))]
             info["stalk_turn_deg"] = turn
-            if None not in turn and max(turn) >= _CURLED_DEG and min(turn) < _STRAIGHT_DEG:
+            if None not in turn and max(turn) >= _CURLED_DEG and max(turn) - min(turn) >= _CURL_MARGIN_DEG:
                 decided = int(np.argmin(turn))
                 info["rule"] = "curled tip"
         if decided is None:
@@ -462,11 +463,13 @@ def _far_tip(blade: np.ndarray, contour: np.ndarray, base: np.ndarray) -> np.nda
     return _middle_of_run(contour, near, seed)
 
 
-def _stalk_turn(mask: np.ndarray, end: np.ndarray) -> float | None:
-    """How far (degrees) the thin stalk at an end of the leaf turns between where it leaves
-    the blade and where it ends; None if there is no stalk at least 3 of its widths long.
+def _stalk_turn(mask: np.ndarray, end: np.ndarray, outward: np.ndarray) -> float | None:
+    """How far (degrees) the thin stalk at an end of the leaf has turned away from the leaf's
+    axis (``outward``, (u, v), pointing off that end) where it ends; None if there is no stalk
+    at least 3 of its widths long.
 
-    A petiole is straight; a drip tip dried or curled into a hook turns by 60 degrees or more.
+    A petiole runs on along the midvein; a drip tip dried or curled into a hook ends 60 degrees
+    or more off it.
     """
     from scipy import ndimage
     from skimage.graph import MCP_Geometric
@@ -495,8 +498,9 @@ def _stalk_turn(mask: np.ndarray, end: np.ndarray) -> float | None:
     if g[far] < 3.0 * width:
         return None
     path = np.array(mcp.traceback(far), float)
-    k = max(2, len(path) // 3)
-    a, b = path[k] - path[0], path[-1] - path[-1 - k]
+    # the direction of its last sixth: a hook at the very end shows
+    m = max(2, len(path) // 6)
+    a, b = np.asarray(outward, float)[::-1], path[-1] - path[-1 - m]  # (v, u), like the path
     cos = a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-9)
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 

@@ -224,3 +224,95 @@ def test_bad_scan_arguments_raise(rng):
         template_from_scan(img, px_per_cm=10, mask=np.ones((5, 5), bool))
     with pytest.raises(WiltfitError, match="no leaf"):
         template_from_scan(np.full((50, 50, 3), 240, np.uint8), px_per_cm=10)
+
+
+# ----------------------------------------------------------------- turned and scaled scans
+
+
+def turn(img, angle_deg, scale=1.0):
+    """The scan turned by ``angle_deg`` (counter-clockwise on screen) and scaled, on a canvas
+    enlarged so that nothing is cut, the new corners filled with the backdrop's colour (the
+    median of the border); returns it and the 2x3 map from old to new pixels."""
+    import cv2
+
+    h, w = img.shape[:2]
+    k = max(2, round(0.02 * min(h, w)))
+    ring = np.concatenate([img[:k].reshape(-1, 3), img[-k:].reshape(-1, 3), img[:, :k].reshape(-1, 3), img[:, -k:].reshape(-1, 3)])
+    M = cv2.getRotationMatrix2D((w / 2, h / 2), angle_deg, scale)
+    c, s = abs(M[0, 0]), abs(M[0, 1])
+    nw, nh = int(np.ceil(h * s + w * c)), int(np.ceil(h * c + w * s))
+    M[0, 2] += nw / 2 - w / 2
+    M[1, 2] += nh / 2 - h / 2
+    bg = tuple(float(x) for x in np.median(ring, axis=0))
+    out = cv2.warpAffine(img, M, (nw, nh), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+    return out, M
+
+
+def crop_of(img, mask):
+    """The box round one leaf of a multi-leaf scan (with a margin of 6 % of its size)."""
+    v, u = np.nonzero(mask)
+    pad = max(10, int(0.06 * max(np.ptp(u), np.ptp(v))))
+    u0, v0 = max(0, u.min() - pad), max(0, v.min() - pad)
+    return img[v0 : v.max() + pad + 1, u0 : u.max() + pad + 1].copy(), np.array([u0, v0])
+
+
+@pytest.fixture(scope="module")
+def leaves(scans):
+    """name -> (single-leaf image, px_per_cm, true base, true tip or None) for every real leaf,
+    multi-leaf scans cropped to one leaf; truth in the crop's pixels (the unturned template's
+    base and tip where there is no label)."""
+    out = {}
+    for name, (img, s, kw, tpl) in scans.items():
+        offset = np.zeros(2)
+        if "mask" in kw:
+            img, offset = crop_of(img, kw["mask"])
+        t = TRUTH.get(name, dict(base=tpl.base_px, tip=tpl.tip_px))
+        out[name] = (img, s, np.asarray(t["base"], float) - offset,
+                     None if "tip" not in t else np.asarray(t["tip"], float) - offset, t.get("base_tol", 0.03))
+    return out
+
+
+# the A4 scans (and the soybean) at half size keep the file fast; the small ones at full size
+TURNED = [(n, a, 0.5) for n in ("single_01", "single_02", "four_a", "four_b", "four_c", "four_d", "soybean")
+          for a in (37, 143, 270)]
+TURNED += [(n, a, 1.0) for n in ("shadow", "lobed_ivy", "lobed_palmate", "lobed_cordate") for a in (37, 143, 270)]
+TURNED += [("single_02", 200, 0.5), ("four_d", 90, 0.5), ("lobed_palmate", 200, 1.5), ("shadow", 0, 1.5)]
+
+
+@pytest.mark.parametrize("name,angle,scale", TURNED)
+def test_a_turned_or_scaled_real_scan_makes_a_model_with_the_same_base_and_tip(name, angle, scale, leaves):
+    img, s, base, tip, base_tol = leaves[name]
+    turned, M = turn(img, angle, scale)
+    model = LeafModel.from_scan(turned, px_per_cm=s * scale)  # automatic base and tip
+    # the base and tip vertices (leaf frame (0, 0) and (L, 0)) in the turned scan, by their UVs
+    H, W = turned.shape[:2]
+    uv = np.asarray(model.uv)
+    px = np.column_stack([uv[:, 0] * W - 0.5, (1 - uv[:, 1]) * H - 0.5])
+    xy = np.asarray(model.mesh.vertices)[:, :2]
+    ends = [px[int(np.argmin(np.linalg.norm(xy - p, axis=1)))] for p in ([0.0, 0.0], [model.length_cm, 0.0])]
+    assert abs(np.linalg.norm(ends[1] - ends[0]) / (s * scale) - model.length_cm) < 1e-6 * model.length_cm
+    back = [np.linalg.solve(M[:, :2], p - M[:, 2]) for p in ends]  # into the unturned scan
+    L = np.linalg.norm(back[1] - back[0])
+    # the same physical ends as the labels (or as the unturned template): measured within
+    # 3.2 % of the length (the shadowed leaf, with its rounded glossy tip half missing from the
+    # mask: 5.4 %)
+    tol = 0.06 if name == "shadow" else base_tol + 0.01
+    assert np.linalg.norm(back[0] - base) <= tol * L
+    if tip is not None:
+        assert np.linalg.norm(back[1] - tip) <= (0.06 if name == "shadow" else 0.04) * L
+
+
+def test_a_leaf_with_a_hooked_tip_gets_a_midvein_along_its_centreline(scans, models):
+    """single_02's dried drip tip curls into a hook: the straight base→tip chord leaves the
+    blade, so the midvein (outline and skeleton) follows the blade's centreline instead."""
+    from wiltfit.venation import check_inside
+
+    tpl, model = scans["single_02"][3], models["single_02"]
+    o = tpl.outline
+    assert np.allclose(o.base, 0) and abs(o.tip[1]) < 1e-9  # the chord is still +X
+    assert not o.shapely().covers(shapely.LineString([o.base, o.tip]))
+    assert np.abs(o.midvein[:, 1]).max() > 0.01 * o.length  # curved
+    check_inside(model.skeleton, o)  # every bone on the blade
+    mid = model.rest[model.skeleton.vein_joints(0), :2]
+    assert np.allclose(mid[-1], o.tip) and len(mid) == 21
+    assert max(shapely.LineString(o.midvein).distance(shapely.points(mid))) < 0.02 * o.length

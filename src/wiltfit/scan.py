@@ -4,7 +4,8 @@
 :class:`~wiltfit.outline.Outline` in the leaf frame: the leaf is segmented, its base and tip are
 found (or given as pixels), the petiole is cut off at the base, the boundary is split at base and
 tip into the two boundary curves and resampled into feature points, a midvein is traced midway
-between them, and a venation type is chosen.
+between them (or along the blade's centreline where the leaf curves), and a venation type is
+chosen.
 
 Frames. A flat scan looks along −Z: image right is +X and image *up* is +Y, so a scan pixel
 ``(u, v)`` maps to view coordinates ``(u, −v) / px_per_cm`` (cm). The leaf frame is that view
@@ -13,14 +14,18 @@ leaf's left (+Y) is then the side that lies counter-clockwise of the base→tip 
 view, i.e. on the left of an observer looking along the midvein from base to tip at the scan.
 
 How the base and tip are found (:func:`find_base_tip`). If an end of the leaf's mirror-symmetry
-axis sits in a notch, the base is the bottom of that sinus (cordate and lobed leaves). Otherwise,
-of the two ends of the principal axis, the base is the end that is clearly less green (a brown
-or woody petiole), else the end holding more of the leaf's area (tips are acute or acuminate
-more often than bases). A petiole there is cut off and the base put where it met the blade. The
-tip is the blade's point farthest from the base that the base sees in a straight line (the
-midvein runs straight from base to tip). This works on the shipped scans with elongated,
-cordate and lobed leaves; it can pick the wrong end of an elliptic leaf whose base is not
-browner or broader than its tip — pass ``base=`` and ``tip=`` there.
+axis sits in a notch, the base is the bottom of that sinus (cordate and lobed leaves; where a
+petiole stub shows by its colour, there). Otherwise, of the two ends of the principal axis, the
+base is the end that is brown or woody while the other is green (a petiole), else the end whose
+thin stalk is straight while the other's curls (a drip tip dried or curled into a hook), else the
+end holding more of the leaf's area (tips are acute or acuminate more often than bases). A
+petiole there is cut off and the base put where it met the blade. The tip is the physical end
+of the blade: the point farthest from the base along paths inside it, so a curled tip is
+followed to its end; for a nearly symmetric leaf told apart by shape alone, where the mirror
+axis leaves the blade. Where the straight base→tip chord would leave the blade (a curved leaf),
+the midvein follows the blade's centreline. This works on the shipped scans (elongated,
+cordate and lobed leaves, at any turn); it can pick the wrong end of an elliptic leaf whose
+base is not browner or broader than its tip — pass ``base=`` and ``tip=`` there.
 """
 
 from __future__ import annotations
@@ -46,6 +51,21 @@ _LOBED_SOLIDITY = 0.88
 # An axis end is a sinus (notch) if it lies this far (fraction of the leaf length) inside the
 # convex hull.
 _SINUS_DEPTH = 0.03
+# The bottom of a sinus: the middle of the boundary stretch within this fraction of the
+# leaf's length of its deepest point.
+_SINUS_FLAT = 0.005
+# ... and a petiole stub, told by its colour, is looked for within this fraction of it.
+_SINUS_STUB = 0.03
+# Petiole colour: an end whose greenness is below _BROWN of the blade's is brown or woody; the
+# other end must be green (at least _GREEN of the blade's) for the rule to decide.
+_BROWN = 0.3
+_GREEN = 0.4
+# A stalk at an end that ends at least _CURLED_DEG off the leaf's axis is a curled tip, if the
+# stalk at the other end ends at least _CURL_MARGIN_DEG closer to it.
+_CURLED_DEG = 60.0
+_CURL_MARGIN_DEG = 40.0
+# The tip: the middle of the boundary stretch within this fraction of the farthest distance.
+_TIP_RUN = 0.01
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,16 +214,28 @@ def find_base_tip(
     Rules, in order (see also the module docstring):
 
     1. **sinus** — if one end of the mirror-symmetry axis sits in a notch (more than 3 % of the
-       leaf's length inside the convex hull), that is the base (cordate and lobed leaves).
+       leaf's length inside the convex hull), that is the base (cordate and lobed leaves): the
+       middle of the notch's (often flat) bottom, or, where a petiole stub shows by its colour
+       near the bottom, the stub (rule ``"sinus (petiole)"``).
     2. **petiole colour** (needs ``image``) — otherwise the ends of the principal axis are
-       compared: the end whose last 3 % is clearly less green than the blade (by over 15 % of
-       the blade's greenness) carries the brown or woody petiole and is the base.
-    3. **blunt** — otherwise the end whose last 15 % holds more of the leaf's area is the base
+       compared: if the last 3 % of one is brown or woody (greenness below 0.3 of the blade's)
+       while the other is green (above 0.4 of it), the brown end carries the petiole and is the
+       base. Two brown ends (a petiole and a dried tip) or a merely paler end (glare, a lesion)
+       do not decide.
+    3. **curled tip** — otherwise, if both ends carry a thin stalk (at least 3 of its widths
+       long) and one ends 60 degrees or more off the leaf's axis, at least 40 degrees more
+       than the other, the curled one is a drip tip dried or curled into a hook, and the other
+       end is the base.
+    4. **blunt** — otherwise the end whose last 25 % holds more of the leaf's area is the base
        (tips are acute or acuminate more often than bases).
 
     A petiole at the base (the thin stalk an opening at a tenth of the blade's width removes) is
-    cut off, and the base is where it met the blade. The tip is the blade's boundary point
-    farthest from the base.
+    cut off, and the base is where it met the blade. The tip is the physical end of the blade:
+    the boundary point farthest from the base along paths inside the blade (the middle of the
+    boundary within 1 % of that distance), so that a curled tip is followed to its end; after
+    rule 4 (a nearly symmetric leaf, its ends told apart by shape alone; a rounded tip's
+    farthest point wanders with the pixels) it is where the mirror axis leaves the blade, and
+    after rule 1 the farthest point the base sees in a straight line.
 
     Returns
     -------
@@ -234,11 +266,21 @@ def find_base_tip(
     base_end = None
     if max(depth) > _SINUS_DEPTH and min(depth) < 0.5 * max(depth):
         end = contour[ip] if depth[0] > depth[1] else contour[im]
-        # the bottom of the notch: the deepest boundary point near where the axis meets it
+        # The bottom of the notch, near where the axis meets it: the middle of the stretch of
+        # boundary within _SINUS_FLAT of the deepest point (a sinus often has a
+        # flat bottom, where the single deepest point wanders with the pixels).
         near = np.flatnonzero(np.linalg.norm(contour - end, axis=1) < 0.1 * length_sym)
         d_near = _hull_depth(contour[near], hull)
-        base_end = contour[near[int(np.argmax(d_near))]]
+        deep = near[d_near >= d_near.max() - _SINUS_FLAT * length_sym]
+        base_end = _middle_of_run(contour, deep, near[int(np.argmax(d_near))])
         info["rule"] = "sinus"
+        if image is not None:
+            # A petiole stub in the sinus shows by its colour: the junction is there.
+            low = near[d_near >= d_near.max() - _SINUS_STUB * length_sym]
+            stub = _least_green(image, mask, contour[low], max(2.0, 0.02 * length_sym))
+            if stub is not None:
+                base_end = stub
+                info["rule"] = "sinus (petiole)"
     else:
         c = pts.mean(axis=0)
         evals, evecs = np.linalg.eigh(np.cov((pts - c).T))
@@ -254,11 +296,20 @@ def find_base_tip(
             blade_g = float(np.median(g[mask]))
             g_end = [float(np.median(g[v[k], u[k]])) for k in sel]
             info["green_ends"] = g_end
-            if blade_g > 0 and abs(g_end[0] - g_end[1]) > 0.15 * blade_g:
+            # One end brown or woody, the other green: a petiole. (Two brown ends are a
+            # petiole and a dried tip; a merely paler end is glare or a lesion.)
+            lo_g, hi_g = sorted(g_end)
+            if blade_g > 0 and lo_g < _BROWN * blade_g and hi_g >= _GREEN * blade_g:
                 decided = int(np.argmin(g_end))
                 info["rule"] = "petiole colour"
         if decided is None:
-            area = [np.count_nonzero(s > hi - 0.15 * length), np.count_nonzero(s < lo + 0.15 * length)]
+            turn = [_stalk_turn(mask, e, sgn * d) for e, sgn in zip(ends, (1.0, -1.0))]
+            info["stalk_turn_deg"] = turn
+            if None not in turn and max(turn) >= _CURLED_DEG and max(turn) - min(turn) >= _CURL_MARGIN_DEG:
+                decided = int(np.argmin(turn))
+                info["rule"] = "curled tip"
+        if decided is None:
+            area = [np.count_nonzero(s > hi - 0.25 * length), np.count_nonzero(s < lo + 0.25 * length)]
             info["end_area"] = area
             decided = int(np.argmax(area))
             info["rule"] = "blunt"
@@ -271,11 +322,11 @@ def find_base_tip(
     opened = ndimage.binary_opening(np.pad(mask, pad), structure=_disk(r))[pad:-pad, pad:-pad]
     thin = mask & ~opened
     lab, n = ndimage.label(thin)
-    length_all = float(np.ptp(pts @ (d_sym if info["rule"] == "sinus" else d)))
+    length_all = float(np.ptp(pts @ (d_sym if info["rule"].startswith("sinus") else d)))
     petiole = np.zeros_like(mask)
     blade = mask
     base = base_end
-    if n and info["rule"] != "sinus":
+    if n and not info["rule"].startswith("sinus"):
         dist = np.hypot(u - base_end[0], v - base_end[1])
         near = (dist < 0.05 * length_all) & thin[v, u]
         if near.any():
@@ -296,10 +347,162 @@ def find_base_tip(
                     base = np.array([cu.mean(), cv.mean()])
     bcont = Silhouette(blade).contours[0]
     base = bcont[int(np.argmin(np.linalg.norm(bcont - base, axis=1)))]
-    tip = _visible_tip(bcont, base, 0.5)
+    if info["rule"].startswith("sinus"):
+        tip = _visible_tip(bcont, base, 0.5)
+    elif info["rule"] == "blunt":
+        # No petiole, no curl, base and tip told apart by shape alone: the leaf is nearly
+        # symmetric, and its tip is where the mirror axis leaves the blade (on a rounded tip
+        # the farthest point wanders with the pixels).
+        tip = _axis_exit(bcont, c_sym, d_sym, base)
+    else:
+        tip = _far_tip(blade, bcont, base)
     info["petiole"] = petiole
     info["blade"] = blade
     return base, tip, info
+
+
+def _axis_exit(contour: np.ndarray, c: np.ndarray, d: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """Where the axis through ``c`` along ``d`` first leaves the blade on the side away from
+    ``base`` (the contour point nearest that crossing): a stray protrusion beyond it or a notch
+    in a rounded end does not move it far."""
+    import shapely
+
+    d = np.asarray(d, float) * (1.0 if (np.asarray(c) - base) @ d >= 0 else -1.0)
+    far = 2.0 * float(np.ptp(contour, axis=0).max())
+    ray = shapely.LineString([c, c + far * d])
+    hit = ray.intersection(shapely.LinearRing(contour))
+    pts = np.array([g.coords[0] for g in getattr(hit, "geoms", [hit]) if not g.is_empty and g.geom_type == "Point"])
+    if len(pts) == 0:
+        return contour[int(np.argmax((contour - c) @ d))]
+    first = pts[int(np.argmin(np.linalg.norm(pts - c, axis=1)))]
+    return contour[int(np.argmin(np.linalg.norm(contour - first, axis=1)))]
+
+
+def _least_green(image, mask, points, radius: float):
+    """Of boundary ``points``, the one whose neighbourhood on the leaf (within ``radius`` px)
+    is least green, if it is clearly less green (below _BROWN... _GREEN of the blade) than the
+    blade: a petiole stub; else None."""
+    from .segmentation import green_index
+
+    g = green_index(image)
+    blade_g = float(np.median(g[mask]))
+    if blade_g <= 0 or len(points) == 0:
+        return None
+    r = int(np.ceil(radius))
+    h, w = mask.shape
+    score = []
+    for p in points:
+        u, v = int(round(p[0])), int(round(p[1]))
+        sl = (slice(max(0, v - r), min(h, v + r + 1)), slice(max(0, u - r), min(w, u + r + 1)))
+        on = mask[sl]
+        score.append(float(np.median(g[sl][on])) if on.any() else np.inf)
+    score = np.asarray(score)
+    i = int(np.argmin(score))
+    if score[i] >= 0.5 * blade_g:
+        return None
+    # the middle of the points as little green as that
+    low = np.flatnonzero(score <= score[i] + 0.1 * blade_g)
+    return points[low[int(np.argmin(np.abs(low - np.median(low))))]]
+
+
+def _middle_of_run(contour: np.ndarray, idx: np.ndarray, seed: int) -> np.ndarray:
+    """The middle (by arc length) of the run of consecutive contour indices in ``idx`` that
+    holds ``seed`` (the contour is a closed ring)."""
+    n = len(contour)
+    keep = np.zeros(n, bool)
+    keep[idx] = True
+    lo = hi = seed
+    while keep[(lo - 1) % n] and (seed - lo) < n:
+        lo -= 1
+    while keep[(hi + 1) % n] and (hi - seed) < n:
+        hi += 1
+    run = contour[np.arange(lo, hi + 1) % n]
+    seg = np.linalg.norm(np.diff(run, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    return run[int(np.argmin(np.abs(arc - 0.5 * arc[-1])))]
+
+
+def _coarse(mask: np.ndarray, size: int) -> tuple[np.ndarray, int, tuple[int, int]]:
+    """The mask's bounding box in blocks of ``step`` x ``step`` px (a block is on if any of
+    its pixels is, so thin parts stay connected), at most ``size`` blocks across; with the step
+    and the box's corner ``(u0, v0)``."""
+    v, u = np.nonzero(mask)
+    v0, u0 = int(v.min()), int(u.min())
+    sub = mask[v0 : v.max() + 1, u0 : u.max() + 1]
+    step = max(1, int(np.ceil(max(sub.shape) / size)))
+    sub = np.pad(sub, ((0, (-sub.shape[0]) % step), (0, (-sub.shape[1]) % step)))
+    small = sub.reshape(sub.shape[0] // step, step, sub.shape[1] // step, step).any(axis=(1, 3))
+    return small, step, (u0, v0)
+
+
+def _far_tip(blade: np.ndarray, contour: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """The leaf's physical tip: the end of the blade farthest from the base along paths inside
+    it (a tip that curls sideways, a drip tip dried into a hook, is followed to its end; the
+    midvein then follows the leaf's centreline, not a straight line).
+
+    Of the boundary points within 1 % of the greatest such distance, the middle of their
+    stretch is taken: on a rounded tip the single farthest point wanders with the pixels.
+    """
+    from skimage.graph import MCP_Geometric
+
+    # work at up to ~400 px across: the tip needs a few pixels, not every one
+    small, step, (u0, v0) = _coarse(blade, 400)
+    b = np.floor((np.asarray(base) - [u0, v0]) / step).astype(int)
+    sv, su = np.nonzero(small)
+    i = int(np.argmin(np.hypot(su - b[0], sv - b[1])))
+    g, _ = MCP_Geometric(np.where(small, 1.0, np.inf)).find_costs([(sv[i], su[i])])
+    g = np.where(small & np.isfinite(g), g, -1.0)
+    # each boundary point takes the distance of its cell (or the nearest cell on the blade)
+    cu = np.clip(np.floor((contour[:, 0] - u0) / step).astype(int), 0, small.shape[1] - 1)
+    cv = np.clip(np.floor((contour[:, 1] - v0) / step).astype(int), 0, small.shape[0] - 1)
+    gc = g[cv, cu]
+    if np.all(gc < 0):
+        return contour[int(np.argmax(np.linalg.norm(contour - base, axis=1)))]
+    seed = int(np.argmax(gc))
+    near = np.flatnonzero(gc >= (1.0 - _TIP_RUN) * gc[seed])
+    return _middle_of_run(contour, near, seed)
+
+
+def _stalk_turn(mask: np.ndarray, end: np.ndarray, outward: np.ndarray) -> float | None:
+    """How far (degrees) the thin stalk at an end of the leaf has turned away from the leaf's
+    axis (``outward``, (u, v), pointing off that end) where it ends; None if there is no stalk
+    at least 3 of its widths long.
+
+    A petiole runs on along the midvein; a drip tip dried or curled into a hook ends 60 degrees
+    or more off it.
+    """
+    from scipy import ndimage
+    from skimage.graph import MCP_Geometric
+
+    edt = ndimage.distance_transform_edt(mask)
+    r = max(2, int(round(0.1 * float(edt.max()))))
+    opened = ndimage.binary_opening(np.pad(mask, r + 1), structure=_disk(r))[r + 1 : -r - 1, r + 1 : -r - 1]
+    thin = mask & ~opened
+    lab, n = ndimage.label(thin, structure=np.ones((3, 3), bool))
+    if n == 0:
+        return None
+    e = tuple(np.round(np.asarray(end)[::-1]).astype(int))
+    gap, (iv, iu) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
+    if gap[e] > 3.0:
+        return None
+    part = lab == lab[iv[e], iu[e]]
+    start = ndimage.binary_dilation(mask & ~thin, structure=np.ones((3, 3), bool)) & part
+    if not start.any():
+        return None
+    cost = np.where(part, 1.0, np.inf)
+    mcp = MCP_Geometric(cost)
+    g, _ = mcp.find_costs(np.argwhere(start))
+    g = np.where(part & np.isfinite(g), g, -1.0)
+    far = np.unravel_index(int(np.argmax(g)), g.shape)
+    width = 2.0 * float(np.median(edt[part]))
+    if g[far] < 3.0 * width:
+        return None
+    path = np.array(mcp.traceback(far), float)
+    # the direction of its last sixth: a hook at the very end shows
+    m = max(2, len(path) // 6)
+    a, b = np.asarray(outward, float)[::-1], path[-1] - path[-1 - m]  # (v, u), like the path
+    cos = a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-9)
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def _visible_tip(contour: np.ndarray, base: np.ndarray, margin: float = 1.5) -> np.ndarray:
@@ -403,9 +606,70 @@ def _midvein(left: np.ndarray, right: np.ndarray, length: float, m: int, poly) -
     return mid
 
 
-def _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name):
+def _centreline(blade: np.ndarray, frame: "_Frame", m: int, poly) -> np.ndarray:
+    """``m`` midvein points (cm, leaf frame) along the blade's centreline from base to tip.
+
+    The path of least cost through the mask from the base to the tip, where a pixel costs
+    the inverse square of its distance to the margin (so the path keeps to the middle of the
+    blade), smoothed as far as it stays on the blade ``poly``, then resampled with
+    :func:`wiltfit.venation.joints_along` so that no straight piece cuts a corner of the blade.
+    """
+    import shapely
+    from scipy import ndimage
+    from skimage.graph import MCP_Geometric
+
+    from .venation import joints_along
+
+    small, step, (u0, v0) = _coarse(blade, 500)
+    lab, n = ndimage.label(small, structure=np.ones((3, 3), bool))
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    small = lab == int(np.argmax(sizes))
+    edt = ndimage.distance_transform_edt(small)
+    cost = np.where(small, 1.0 / (edt + 0.5) ** 2, np.inf)
+    sv, su = np.nonzero(small)
+    cells = np.column_stack([su * step + u0, sv * step + v0]).astype(float) + 0.5 * (step - 1)
+
+    def cell(p):
+        i = int(np.argmin(np.linalg.norm(cells - p, axis=1)))
+        return (int(sv[i]), int(su[i]))
+
+    a, b = cell(frame.base_px), cell(frame.tip_px)
+    mcp = MCP_Geometric(cost)
+    mcp.find_costs([a], [b])
+    path = np.array(mcp.traceback(b), float)[:, ::-1] * step + [u0, v0] + 0.5 * (step - 1)
+    path = np.vstack([frame.base_px, path, frame.tip_px])
+    xy = frame.pixel_to_leaf(path)
+    xy[0], xy[-1] = (0.0, 0.0), (float(np.linalg.norm(frame.pixel_to_leaf(frame.tip_px)[0])), 0.0)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 0])
+    xy = xy[keep]
+    grown = poly.buffer(1e-6 * max(float(np.ptp(xy, axis=0).max()), 1e-300))
+    best = xy
+    # smooth the pixel staircase, ends fixed, as much as the blade allows
+    for width in (9, 5, 3):
+        if len(xy) <= width:
+            continue
+        k = np.ones(width) / width
+        sm = xy.copy()
+        for axis in (0, 1):
+            padded = np.concatenate([np.full(width // 2, xy[0, axis]), xy[:, axis], np.full(width // 2, xy[-1, axis])])
+            sm[:, axis] = np.convolve(padded, k, mode="valid")
+        sm[0], sm[-1] = xy[0], xy[-1]
+        if grown.covers(shapely.LineString(sm)):
+            best = sm
+            break
+    pts = joints_along(best, m - 1, poly)
+    pts[0], pts[-1] = xy[0], xy[-1]
+    return pts
+
+
+def _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name, blade=None):
     """Split a counter-clockwise boundary ring (px) at base ``ib`` and tip ``it`` into an
-    :class:`Outline` in the leaf frame (cm); returns it with the base and tip pixels."""
+    :class:`Outline` in the leaf frame (cm); returns it with the base and tip pixels.
+
+    The midvein runs midway across the blade at each station along the base→tip chord; where
+    that leaves the blade (a curved leaf, a tip curled into a hook), it follows the centreline
+    of the ``blade`` mask instead (:func:`_centreline`)."""
     import shapely
 
     base_px, tip_px = cont[ib].copy(), cont[it].copy()
@@ -433,6 +697,8 @@ def _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name):
         if poly.geom_type != "Polygon":
             poly = max(getattr(poly, "geoms", [poly]), key=lambda g: g.area)
     mid = _midvein(left, right, length, midvein_points, poly)
+    if blade is not None and not poly.buffer(1e-6 * length).covers(shapely.LineString(mid)):
+        mid = _centreline(blade, frame, midvein_points, poly)
     outline = Outline(left, right, mid, name=name)
     try:
         outline.validate()
@@ -537,6 +803,8 @@ def template_from_scan(
     base = _check_pixel(base, "base", h, w)
     tip = _check_pixel(tip, "tip", h, w)
     if mask is None:
+        # The petiole stays in the mask: find_base_tip cuts it off at the base and keeps it.
+        segment_kwargs.setdefault("remove_stem", False)
         leaf = segment_leaf(img, **segment_kwargs)
     else:
         leaf = check_mask(mask, "mask", min_size=2, min_pixels=0, integers=True)
@@ -551,37 +819,39 @@ def template_from_scan(
     if leaf.sum() < 50:
         raise WiltfitError(f"the leaf in the scan has only {int(leaf.sum())} px; too small")
 
-    auto_base, _, info = find_base_tip(leaf, img)
+    auto_base, auto_tip, info = find_base_tip(leaf, img)
     blade = info["blade"] if base is None else leaf
     petiole = info["petiole"] if base is None else np.zeros_like(leaf)
     cont = Silhouette(blade).contours[0]
     if base is None:
         base = auto_base
     ib = int(np.argmin(np.linalg.norm(cont - base, axis=1)))
-    if tip is not None:
-        candidates = [tip]
-    else:
-        # The straight midvein must stay on the blade once the boundary is resampled into
-        # feature points: try the farthest visible tip with growing margins.
-        candidates = [_visible_tip(cont, cont[ib], margin) for margin in (0.5, 1.5, 3.0)]
-    for k, cand in enumerate(candidates):
-        it = int(np.argmin(np.linalg.norm(cont - cand, axis=1)))
-        if ib == it or np.linalg.norm(cont[it] - cont[ib]) < 2.0:
-            raise WiltfitError("base and tip fall on the same point of the leaf boundary")
-        outline, base_px, tip_px = _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name)
-        straight = shapely.LineString([outline.base, outline.tip])
-        if k == len(candidates) - 1 or outline.shapely().buffer(1e-6 * outline.length).covers(straight):
-            break
+    if tip is None:
+        # The physical tip (a curled tip followed to its end; the midvein follows the leaf's
+        # centreline where the straight chord would leave the blade).
+        tip = auto_tip if base is auto_base else _far_tip(blade, cont, cont[ib])
+    it = int(np.argmin(np.linalg.norm(cont - tip, axis=1)))
+    if ib == it or np.linalg.norm(cont[it] - cont[ib]) < 2.0:
+        raise WiltfitError("base and tip fall on the same point of the leaf boundary")
+    outline, base_px, tip_px = _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name, blade)
 
+    vkw: dict = {}
     if venation is None:
         solidity = float(blade.sum()) / max(
             float(shapely.convex_hull(shapely.MultiPoint(cont)).area), 1.0
         )
-        lobed = solidity < _LOBED_SOLIDITY or info.get("rule") == "sinus"
+        lobed = solidity < _LOBED_SOLIDITY or info.get("rule", "").startswith("sinus")
         venation = "actinodromous" if lobed else "pinnate"
-
-    vkw: dict = {}
-    if venation == "actinodromous":
+        if lobed:
+            ends = _lateral_ends(outline, per_side=2)
+            if ends is None:
+                # Primaries radiate from the base; if the base sees no lateral part of the
+                # blade (a pointed base; a ragged margin lowered the solidity), the leaf is
+                # pinnate.
+                venation = "pinnate"
+            else:
+                vkw = {"primaries": len(ends) + 1, "ends": ends}
+    elif venation == "actinodromous":
         ends = _lateral_ends(outline, per_side=2)
         if ends is not None:
             vkw = {"primaries": len(ends) + 1, "ends": ends}

@@ -507,7 +507,7 @@ def _without_stem(mask: np.ndarray, photo):
     full = mask
     if a is not None and a.ndim == 3:
         try:
-            fg = segment_leaf(a, method="background")
+            fg = segment_leaf(a, method="background", remove_stem=False)
         except WiltfitError:
             fg = None
         if fg is not None and (fg & mask).sum() >= 0.8 * mask.sum() and fg.sum() <= 4 * mask.sum():

@@ -498,24 +498,37 @@ def fit_photo(
 
 
 def _without_stem(mask: np.ndarray, photo):
-    """A side view's silhouette without the stem that runs off the image, and where the stem
-    met the leaf (:func:`wiltfit.segmentation.split_stem`). For a photo, the stem is looked for
-    in everything unlike the backdrop (a brown or grey stem is not green)."""
+    """A side view's silhouette without the stem, and where the stem met the leaf (the base).
+
+    For a photo, the leaf's silhouette comes without its stem (``segment_leaf`` removes stems);
+    the stem is what the same segmentation keeps when told to keep stems, and the base is where
+    its largest piece touches the leaf. For a bare mask, a stem that runs off the image is split
+    off (:func:`wiltfit.segmentation.split_stem`).
+    """
+    from scipy import ndimage
+
     from ..segmentation import segment_leaf, split_stem
 
     a = np.asarray(photo) if not isinstance(photo, (str, bytes)) and not hasattr(photo, "__fspath__") else None
-    full = mask
-    if a is not None and a.ndim == 3:
-        try:
-            fg = segment_leaf(a, method="background", remove_stem=False)
-        except WiltfitError:
-            fg = None
-        if fg is not None and (fg & mask).sum() >= 0.8 * mask.sum() and fg.sum() <= 4 * mask.sum():
-            full = fg | mask
-    leaf, base = split_stem(full)
-    if base is None:
+    if a is None or a.ndim != 3:
+        return split_stem(mask)
+    try:
+        full = segment_leaf(a, remove_stem=False)
+    except WiltfitError:
         return mask, None
-    return leaf & _dilate(mask, 2) if a is not None and a.ndim == 3 else leaf, base
+    stem = full & ~mask
+    touch = ndimage.binary_dilation(mask, structure=np.ones((3, 3)))
+    lab, n = ndimage.label(stem, structure=np.ones((3, 3)))
+    best, size = 0, 0
+    for k in range(1, n + 1):
+        part = lab == k
+        if (part & touch).any() and part.sum() > size:
+            best, size = k, int(part.sum())
+    if not best or size < 10:
+        return mask, None
+    contact = ndimage.binary_dilation(lab == best, structure=np.ones((3, 3))) & mask
+    cv, cu = np.nonzero(contact)
+    return mask, np.array([float(cu.mean()), float(cv.mean())])
 
 
 def _dilate(mask: np.ndarray, r: int) -> np.ndarray:

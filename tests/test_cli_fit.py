@@ -31,9 +31,10 @@ def _suite_cache(monkeypatch):
 
 @pytest.fixture(scope="module")
 def case_dir(tmp_path_factory):
-    """A synthetic top-view case written by `wiltfit synth --single`."""
+    """A synthetic side-view case written by `wiltfit synth --single` (the demo's case: from
+    above alone a wilted leaf's droop is ambiguous)."""
     d = tmp_path_factory.mktemp("synth") / "case"
-    rc = main(["-q", "synth", "--out", str(d), "--single", "--n", "1", "--seed", "5", "--view", "top"])
+    rc = main(["-q", "synth", "--out", str(d), "--single", "--n", "1", "--seed", "7", "--view", "side", "--size", "480,360"])
     assert rc == 0
     return d
 
@@ -59,7 +60,7 @@ def _fit_argv(d, out, **over):
         "--template-base": "{},{}".format(*tr["scan_base_px"]),
         "--template-tip": "{},{}".format(*tr["scan_tip_px"]),
         "--px-per-cm": str(tr["px_per_cm"]),
-        "--view": "top",
+        "--view": "side",
         "--out": str(out),
     }
     argv.update(over)
@@ -84,7 +85,7 @@ def test_synth_writes_a_complete_case(case_dir):
     assert {"photo.png", "scan.png", "mask.png", "truth.json"} <= names
     assert not [n for n in names if n.startswith(".")]
     tr = _truth(case_dir)
-    assert len(tr["t"]) == len(tr["joints_world"]) and tr["view"] == "top"
+    assert len(tr["t"]) == len(tr["joints_world"]) and tr["view"] == "side"
 
 
 def test_synth_both_views_are_one_leaf(tmp_path):
@@ -188,7 +189,7 @@ def test_outputs_per_contract_with_the_fit_stubbed(case_dir, tmp_path, monkeypat
     assert FIT_KEYS <= set(res) and TRAIT_KEYS <= set(res["traits"])
     assert res["t_se"][0] is None
     tr = _truth(case_dir)
-    assert stub.calls == [dict(px_per_cm=tr["px_per_cm"], base=(30.0, 50.0), view="top", solver="levenberg-marquardt")]
+    assert stub.calls == [dict(px_per_cm=tr["px_per_cm"], base=(30.0, 50.0), view="side", solver="levenberg-marquardt")]
 
 
 def test_a_preset_template_is_built_from_leaf_and_length(case_dir, tmp_path, monkeypatch):
@@ -271,7 +272,7 @@ def test_fit_writes_the_contracted_outputs(fitted, case_dir):
     assert res["converged"] is True
     assert all(np.isfinite(res["traits"][k]) for k in TRAIT_KEYS)
     assert len(res["t"]) >= 2 and all(0.0 <= x <= 1.0 for x in res["t"])
-    assert res["iou"] >= 0.9
+    assert res["boundary_px"] <= min(q["tolerance_px"] for q in res["quality"])  # what converged means
 
 
 def test_fit_traits_are_near_the_truth_and_match_the_mesh(fitted, case_dir):

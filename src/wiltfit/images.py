@@ -190,14 +190,16 @@ def check_pixel(p, name: str, shape: tuple[int, int], *, what: str = "image", in
     return a
 
 
-def check_positive(x, name: str) -> float:
-    """``x`` as a positive finite float, else a :class:`WiltfitError` naming ``name``."""
+def check_positive(x, name: str, unit: str = "") -> float:
+    """``x`` as a positive finite float, else a :class:`WiltfitError` naming ``name`` (and the
+    ``unit`` it is in, e.g. ``"cm"``)."""
+    what = f"a positive number ({unit})" if unit else "a positive number"
     try:
         f = float(x)
     except (TypeError, ValueError):
-        raise WiltfitError(f"{name} must be a positive number; got {x!r}") from None
+        raise WiltfitError(f"{name} must be {what}; got {x!r}") from None
     if not np.isfinite(f) or f <= 0:
-        raise WiltfitError(f"{name} must be a positive number; got {x!r}")
+        raise WiltfitError(f"{name} must be {what}; got {x!r}")
     return f
 
 

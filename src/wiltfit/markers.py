@@ -47,13 +47,9 @@ def _dictionary(name: str):
 
 
 def _check_length(x, name: str = "marker_length_cm") -> float:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        raise WiltfitError(f"{name} must be a positive number (cm); got {x!r}") from None
-    if not np.isfinite(v) or v <= 0:
-        raise WiltfitError(f"{name} must be a positive number (cm); got {x!r}")
-    return v
+    from .images import check_positive
+
+    return check_positive(x, name, "cm")
 
 
 @dataclass(frozen=True, eq=False)

@@ -96,11 +96,9 @@ def _pixel(text: str | None, name: str):
 
 
 def _positive(x, name: str) -> float:
-    from .._errors import WiltfitError
+    from ..images import check_positive
 
-    if x is None or not (x > 0 and x != float("inf")):
-        raise WiltfitError(f"{name} must be a positive number; got {x!r}")
-    return float(x)
+    return check_positive(x, name)
 
 
 def cache_dir() -> str:

@@ -181,7 +181,8 @@ def write_outputs(out, res, photo, summary: dict, *, target_mask, extra: dict | 
         fitted = res.masks[0] if getattr(res, "masks", None) else None
         traits = res.traits
         title = (
-            f"IoU {res.iou:.3f}   tip drop {traits.tip_drop_cm:.2f} cm   droop {traits.droop_angle_deg:.1f}°   "
+            f"{'' if res.converged else 'NOT CONVERGED   '}outline within {res.boundary_px:.1f} px (IoU {res.iou:.2f})   "
+            f"tip drop {traits.tip_drop_cm:.2f} cm   droop {traits.droop_angle_deg:.1f}°   "
             f"projected area {traits.projected_area_cm2:.1f} cm² ({100 * traits.projected_area_ratio:.0f}% of flat)"
         )
         plot_fit_overlay(photo, target_mask, fitted, mesh3d=res.mesh, path=tmp / "overlay.png", title=title)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from wiltfit import WiltfitError, synth
-from wiltfit.fit import View, fit_photo, fit_views
+from wiltfit.fit import View, fit_photo
 from wiltfit.fit._fit import _layout, _restart_veins
 from wiltfit.fit._objective import STAGES, get_solver, make_args
 from wiltfit.residual import ViewTarget

@@ -322,7 +322,6 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
     from tqdm.auto import tqdm
 
     from .. import _atomic
-    from .._errors import WiltfitError
     from ..fit import fit_photo
 
     out = Path(args.out)

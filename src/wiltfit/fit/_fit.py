@@ -28,7 +28,7 @@ import numpy as np
 from jaxtyping import Bool
 
 from .._errors import WiltfitError
-from ..camera import OrthographicCamera, PinholeCamera, leaf_rotation, side_camera, top_camera
+from ..camera import OrthographicCamera, PinholeCamera, side_camera, top_camera
 from ..residual import ViewTarget
 from ._objective import OUTCOMES, STAGES, get_solver, make_args, stack
 from ._result import FitResult, fit_quality, iou, render_mask
@@ -484,7 +484,6 @@ def fit_photo(
     if base is not None:
         base = finite_vector(base, "base", 2, "a pixel (u, v)")
     mask, sdf = _silhouette_of(photo)
-    known = base is not None
     if view == "top":
         mask, sdf = _without_petiole(mask, photo), None
     else:

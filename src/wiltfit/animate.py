@@ -64,6 +64,17 @@ class Wilt:
         return self.plant.mesh(self.vertices[frame])
 
 
+# Poses per call of the compiled plant deformation. Every call has this shape, so the deformation
+# compiles once (small batches also compile faster than one of every frame): the schedule and the
+# poses the collision search asks for all go through it in chunks.
+_ROWS = 4
+# Consecutive requested frames checked for self-intersection with one broad phase, when nothing
+# pierced lately.
+_WINDOW = 8
+# Resolution of the collision cut: a move is cut back to a multiple of 2**-_CUT_STEPS of itself.
+_CUT_STEPS = 6
+
+
 def wilt(
     plant: Plant,
     t_frames: Float[np.ndarray, "frames joints"],
@@ -86,7 +97,8 @@ def wilt(
         Hard constraints, see :func:`wiltfit.constraints.constrained_pose`.
     avoid_collisions : bool
         Check every leaf of every frame for self-intersection and cut offending moves back to
-        the largest safe part, starting from the previous frame's (safe) ``t``.
+        the largest safe part, starting from the previous frame's (safe) ``t``
+        (:func:`wiltfit.collision.avoid_self_intersection`, one frame after the other).
     progress : bool
         Show a tqdm progress bar over the frames.
 
@@ -94,10 +106,6 @@ def wilt(
     -------
     Wilt
     """
-    import jax
-
-    from .collision import avoid_self_intersection, self_intersections
-
     if not isinstance(plant, Plant):
         raise WiltfitError(f"plant must be a Plant; got {type(plant).__name__}")
     T = np.asarray(t_frames, dtype=float)
@@ -107,40 +115,210 @@ def wilt(
         raise WiltfitError(f"t_frames must have shape (frames, {plant.n_joints}); got {T.shape}")
     if not np.all(np.isfinite(T)):
         raise WiltfitError("t_frames contains NaN or infinite values")
-    f = plant.deformer(max_droop_cm=max_droop_cm, min_angle_deg=min_angle_deg)
-    t_used, V = jax.jit(jax.vmap(f))(T)
-    t_used = np.array(t_used)
-    V = np.array(V)
+    deform = _Poses(plant.deformer(max_droop_cm=max_droop_cm, min_angle_deg=min_angle_deg))
+    t_used, V = deform(T)
     cuts = np.zeros((T.shape[0], len(plant.leaves)), dtype=bool)
     if avoid_collisions:
-        from tqdm.auto import tqdm
-
-        jsl, vsl = plant.joint_slices, plant.vertex_slices
-        leaf_fns = []
-        for leaf in plant.leaves:
-            g = jax.jit(leaf.leaf_deformer(max_droop_cm=max_droop_cm, min_angle_deg=min_angle_deg))
-            R, p = leaf.rotation, leaf.position
-            leaf_fns.append(lambda t, g=g, R=R, p=p: _to_world(g(t), R, p))
-        t_prev = [np.zeros(leaf.n_joints) for leaf in plant.leaves]
-        bar = tqdm(range(T.shape[0]), desc="self-intersection", unit="frame", disable=not progress)
-        for k in bar:
-            for i, leaf in enumerate(plant.leaves):
-                if self_intersections(V[k, vsl[i]], leaf.faces).shape[0]:
-                    tu, v, _ = avoid_self_intersection(
-                        leaf_fns[i], leaf.faces, t_prev[i], T[k, jsl[i]], parent=leaf.parent,
-                        vertex_joint=leaf.vertex_joint, steps=6,
-                    )
-                    t_used[k, jsl[i]] = tu
-                    V[k, vsl[i]] = v
-                    cuts[k, i] = True
-                t_prev[i] = t_used[k, jsl[i]]
-        bar.close()
+        t_used, V, cuts = _avoid_self_intersection(plant, T, t_used, V, deform, progress=progress)
     return Wilt(plant=plant, t=t_used, vertices=V, cuts=cuts)
 
 
-def _to_world(tv, R, p):
-    t, v = tv
-    return np.asarray(t), p + np.asarray(v) @ R.T
+class _Poses:
+    """``f(T) -> (t_used, V)`` for many poses at once, through one compiled batch shape."""
+
+    def __init__(self, f, rows: int = _ROWS):
+        import jax
+
+        self._g = jax.jit(jax.vmap(f))
+        self.rows = rows
+
+    def __call__(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m, r = T.shape[0], self.rows
+        padded = np.concatenate([T, np.repeat(T[-1:], (-m) % r, axis=0)])
+        out = [self._g(padded[a: a + r]) for a in range(0, padded.shape[0], r)]
+        t = np.concatenate([np.asarray(o[0]) for o in out])[:m]
+        V = np.concatenate([np.asarray(o[1]) for o in out])[:m]
+        return t, V
+
+
+def _avoid_self_intersection(plant, T, t_used, V, deform, *, progress):
+    """Frame after frame, cut every leaf's piercing move back (see :func:`wilt`).
+
+    The answer is :func:`wiltfit.collision.avoid_self_intersection`'s for every leaf of every
+    frame (a search from the leaf's last safe pose whenever the requested pose pierces), found
+    with less work (:class:`_Leaf` for one leaf's share):
+
+    * a pose is first tested on the pairs that pierced lately — one of them piercing again
+      proves it unsafe;
+    * the culprit joints of a requested pose that pierces are found from those pairs and a test
+      of only the triangles carried by joints not blamed yet;
+    * where nothing pierced lately, the requested frames are checked a window at a time;
+    * the poses a leaf's search will probably ask for — guessed from the answers of its previous
+      search — are deformed for all leaves in one call;
+    * a full test skips the triangles that did not move since the leaf's last safe pose.
+    """
+    from tqdm.auto import tqdm
+
+    from .collision import CutBack
+
+    leaves = plant.leaves
+    jsl, vsl = plant.joint_slices, plant.vertex_slices
+    n_frames = T.shape[0]
+    state = [_Leaf(x, V[:, s], t_used[:, j]) for x, s, j in zip(leaves, vsl, jsl)]
+    t_out, V_out = t_used.copy(), V.copy()
+    cuts = np.zeros((n_frames, len(leaves)), dtype=bool)
+    for k in tqdm(range(n_frames), desc="self-intersection", unit="frame", disable=not progress):
+        searches = {}
+        for i, st in enumerate(state):
+            culprits = st.requested(k, T[k, jsl[i]])
+            if culprits is None:  # the requested pose is safe
+                st.safe(t_used[k, jsl[i]], V[k, vsl[i]])
+            else:
+                searches[i] = CutBack(st.t, T[k, jsl[i]], culprits, _CUT_STEPS)
+        while any(not s.done for s in searches.values()):
+            plan = {i: state[i].guess(s) for i, s in searches.items() if not s.done}
+            rows = np.repeat(T[k][None], max(len(p) for p in plan.values()), axis=0)
+            for i, reqs in plan.items():
+                for r, (_, t) in enumerate(reqs):
+                    rows[r, jsl[i]] = t
+            unknown = [i for i in plan if state[i].V is None]  # t = 0, not yet posed
+            if unknown:
+                rows = np.concatenate([rows, np.zeros((1, T.shape[1]))])
+            tu, Vr = deform(rows)
+            for i in unknown:
+                state[i].V = Vr[-1, vsl[i]]
+                state[i].proven = bool(state[i].check.rest_is_clean)
+            for i, reqs in plan.items():
+                st, s = state[i], searches[i]
+                for r, (key, t) in enumerate(reqs):
+                    if s.done or s.request()[0] != key:
+                        break  # guessed wrong: ask again
+                    s.tell(st.test(t, tu[r, jsl[i]], Vr[r, vsl[i]], key))
+        for i, s in searches.items():
+            t_new, v_new = state[i].finish(s)
+            t_out[k, jsl[i]] = t_new
+            V_out[k, vsl[i]] = v_new
+            cuts[k, i] = True
+    return t_out, V_out, cuts
+
+
+class _Leaf:
+    """One leaf's share of :func:`_avoid_self_intersection`.
+
+    Keeps the leaf's last safe pose (``t``, ``V``), the pairs that pierced lately (most recent
+    first), the piercing pairs of requested frames already checked in a window, and the answers
+    of its last search (to guess the next one's).
+    """
+
+    _MAX_SUSPECTS = 1000
+
+    def __init__(self, leaf, V_frames, t_frames):
+        from .collision import MeshCheck
+
+        self.leaf = leaf
+        self.check = MeshCheck(leaf.faces, n_vertices=leaf.n_vertices, joints=leaf.joints,
+                               weights=leaf.weights, parent=leaf.parent, rest=leaf.vertices)
+        self._tri_joint = leaf.vertex_joint[leaf.faces]  # (F, 3): what culprit_joints reads
+        self.V_frames, self.t_frames = V_frames, t_frames  # the requested frames, posed
+        self.windows = {}  # frame -> its piercing pairs, from a window check
+        self.t = np.zeros(leaf.n_joints)
+        self.V = None  # mesh of self.t; None: not yet posed (t = 0)
+        self.proven = False  # whether self.V was checked free of self-intersection
+        self.suspects = np.zeros((0, 2), dtype=np.int64)
+        self.answers, self.last_answers, self.tried = [], [], {}
+
+    # -- the requested frame
+
+    def requested(self, k: int, t_target: np.ndarray) -> np.ndarray | None:
+        """The culprit joints of requested frame ``k``, or ``None`` when it does not pierce.
+
+        Exactly :func:`wiltfit.collision.culprit_joints` of all its piercing pairs: only pairs
+        with a triangle carried by a joint outside the blame so far can add a culprit.
+        """
+        from .collision import _ancestors
+
+        V, t = self.V_frames[k], self.t_frames[k]
+        check, parent = self.check, self.leaf.parent
+        if k in self.windows:
+            hits = self.windows.pop(k)
+        else:
+            known = self.suspects[check.pierce(V, self.suspects)] if self.suspects.shape[0] else None
+            if known is not None and known.shape[0]:
+                blamed = _ancestors(parent, self._tri_joint[known].ravel())
+                free = ~blamed[self._tri_joint].all(axis=1)
+                more = check.pairs(V, t=t, changed=free) if free.any() else known[:0]
+                hits = np.concatenate([known, more])
+            else:  # nothing known: check this frame and the next ones at once
+                stop = min(k + _WINDOW, self.V_frames.shape[0])
+                found = check.pairs_many(self.V_frames[k:stop], self.t_frames[k:stop])
+                self.windows.update(zip(range(k + 1, stop), found[1:]))
+                hits = found[0]
+        if hits.shape[0] == 0:
+            return None
+        self.suspect(hits)
+        return _ancestors(parent, self._tri_joint[hits].ravel()) & (t_target != self.t)
+
+    def safe(self, t, V):
+        self.t, self.V, self.proven = t, V, True
+
+    # -- the search
+
+    def suspect(self, pairs):
+        """Remember piercing pairs, most recent first."""
+        if pairs.shape[0]:
+            both = np.concatenate([pairs, self.suspects])
+            _, first = np.unique(both, axis=0, return_index=True)
+            self.suspects = both[np.sort(first)][: self._MAX_SUSPECTS]
+
+    def pierced(self, V, quick: bool = False) -> bool:
+        """Whether pose ``V`` pierces through a remembered pair (the recent ones tried first;
+        only a few when ``quick``)."""
+        lo = 0
+        for hi in (64,) if quick else (64, self.suspects.shape[0]):
+            if hi > lo and self.check.pierce(V, self.suspects[lo:hi]).any():
+                return True
+            lo = max(lo, hi)
+        return False
+
+    def guess(self, search) -> list:
+        """The poses ``search`` will probably ask for, up to one call's worth."""
+        copy, reqs = search.copy(), []
+        n = len(self.answers)
+        while len(reqs) < _ROWS and (req := copy.request()) is not None:
+            reqs.append(req)
+            m = n + len(reqs) - 1
+            copy.tell(self.last_answers[m] if m < len(self.last_answers) else req[0][1] == 0.0)
+        return reqs
+
+    def test(self, t_request, t_used, V, key) -> bool:
+        """Whether pose ``V`` (of request ``t_request``) is free of self-intersection."""
+        self.tried[key] = (t_used, V)
+        check = self.check
+        safe = True
+        if self.pierced(V, quick=key[1] == 0.0):  # the move's start is usually safe
+            safe = False
+        else:
+            changed = None
+            if self.proven:
+                changed = check.changed(t_request, self.t)
+                same = check.faces[~changed]
+                if not np.array_equal(V[same], self.V[same]):
+                    changed = None  # not bit for bit the last safe pose after all: test it all
+            if changed is None or changed.any():
+                h = check.pairs(V, t=t_used, changed=changed)
+                if h.shape[0]:
+                    self.suspect(h)
+                    safe = False
+        self.answers.append(safe)
+        return safe
+
+    def finish(self, search) -> tuple[np.ndarray, np.ndarray]:
+        """The pose the search ended on (now the last safe one)."""
+        if search.result is not None:  # tested safe
+            self.t, self.V = self.tried[search.result]
+            self.proven = True
+        self.last_answers, self.answers, self.tried = self.answers, [], {}
+        return self.t, self.V
 
 
 # ----------------------------------------------------------------------------- file output

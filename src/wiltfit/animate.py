@@ -64,10 +64,12 @@ class Wilt:
         return self.plant.mesh(self.vertices[frame])
 
 
-# Poses per call of the compiled plant deformation. Every call has this shape, so the deformation
-# compiles once (small batches also compile faster than one of every frame): the schedule and the
-# poses the collision search asks for all go through it in chunks.
-_ROWS = 4
+# Leaf poses per call of the compiled deformation (Plant.leaf_poses). Every call has this shape, so
+# the deformation compiles once: the schedule's frames and the poses the collision search asks for
+# all go through it in chunks.
+_SLOTS = 12
+# Poses of one leaf's collision search guessed ahead and deformed together.
+_GUESS = 5
 # Consecutive requested frames checked for self-intersection with one broad phase, when nothing
 # pierced lately.
 _WINDOW = 8
@@ -115,8 +117,8 @@ def wilt(
         raise WiltfitError(f"t_frames must have shape (frames, {plant.n_joints}); got {T.shape}")
     if not np.all(np.isfinite(T)):
         raise WiltfitError("t_frames contains NaN or infinite values")
-    deform = _Poses(plant.deformer(max_droop_cm=max_droop_cm, min_angle_deg=min_angle_deg))
-    t_used, V = deform(T)
+    deform = _Poses(plant, plant.leaf_poses(max_droop_cm=max_droop_cm, min_angle_deg=min_angle_deg))
+    t_used, V = deform.frames(T)
     cuts = np.zeros((T.shape[0], len(plant.leaves)), dtype=bool)
     if avoid_collisions:
         t_used, V, cuts = _avoid_self_intersection(plant, T, t_used, V, deform, progress=progress)
@@ -124,21 +126,43 @@ def wilt(
 
 
 class _Poses:
-    """``f(T) -> (t_used, V)`` for many poses at once, through one compiled batch shape."""
+    """Leaf poses in chunks of one compiled shape (:meth:`wiltfit.plant.Plant.leaf_poses`)."""
 
-    def __init__(self, f, rows: int = _ROWS):
-        import jax
+    def __init__(self, plant, poses, slots: int = _SLOTS):
+        self.plant, self.poses, self.slots = plant, poses, slots
 
-        self._g = jax.jit(jax.vmap(f))
-        self.rows = rows
-
-    def __call__(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        m, r = T.shape[0], self.rows
-        padded = np.concatenate([T, np.repeat(T[-1:], (-m) % r, axis=0)])
-        out = [self._g(padded[a: a + r]) for a in range(0, padded.shape[0], r)]
-        t = np.concatenate([np.asarray(o[0]) for o in out])[:m]
+    def run(self, leaf: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Poses of ``leaf (m,)`` for padded ``t (m, n)``: ``t_used (m, n)``, ``V (m, Vmax, 3)``."""
+        m, r = leaf.shape[0], self.slots
+        pad = (-m) % r
+        leaf = np.concatenate([leaf, np.repeat(leaf[-1:], pad)])
+        t = np.concatenate([t, np.repeat(t[-1:], pad, axis=0)])
+        out = [self.poses(leaf[a: a + r], t[a: a + r]) for a in range(0, leaf.shape[0], r)]
+        tu = np.concatenate([np.asarray(o[0]) for o in out])[:m]
         V = np.concatenate([np.asarray(o[1]) for o in out])[:m]
-        return t, V
+        return tu, V
+
+    def leaf_t(self, leaf: int, t: np.ndarray) -> np.ndarray:
+        out = np.zeros(self.poses.n_joints)
+        out[: t.shape[0]] = t
+        return out
+
+    def frames(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every leaf in every frame of ``T (frames, joints)``: ``t_used``, ``V (frames, V, 3)``."""
+        leaves, n = self.plant.leaves, self.poses.n_joints
+        jsl, vsl = self.plant.joint_slices, self.plant.vertex_slices
+        F, L = T.shape[0], len(leaves)
+        leaf = np.tile(np.arange(L), F)
+        t = np.zeros((F * L, n))
+        for i, x in enumerate(leaves):
+            t[i::L, : x.n_joints] = T[:, jsl[i]]
+        tu, V = self.run(leaf, t)
+        t_out = np.empty(T.shape)
+        V_out = np.empty((F, sum(x.n_vertices for x in leaves), 3))
+        for i, x in enumerate(leaves):
+            t_out[:, jsl[i]] = tu[i::L, : x.n_joints]
+            V_out[:, vsl[i]] = V[i::L, : x.n_vertices]
+        return t_out, V_out
 
 
 def _avoid_self_intersection(plant, T, t_used, V, deform, *, progress):
@@ -176,24 +200,22 @@ def _avoid_self_intersection(plant, T, t_used, V, deform, *, progress):
             else:
                 searches[i] = CutBack(st.t, T[k, jsl[i]], culprits, _CUT_STEPS)
         while any(not s.done for s in searches.values()):
-            plan = {i: state[i].guess(s) for i, s in searches.items() if not s.done}
-            rows = np.repeat(T[k][None], max(len(p) for p in plan.values()), axis=0)
-            for i, reqs in plan.items():
-                for r, (_, t) in enumerate(reqs):
-                    rows[r, jsl[i]] = t
-            unknown = [i for i in plan if state[i].V is None]  # t = 0, not yet posed
-            if unknown:
-                rows = np.concatenate([rows, np.zeros((1, T.shape[1]))])
-            tu, Vr = deform(rows)
-            for i in unknown:
-                state[i].V = Vr[-1, vsl[i]]
+            plan = [(i, req) for i, s in searches.items() if not s.done
+                    for req in state[i].guess(s)]
+            unknown = [i for i in searches if state[i].V is None]  # t = 0, not yet posed
+            leaf = np.array([i for i, _ in plan] + unknown)
+            t = np.stack([deform.leaf_t(i, req[1]) for i, req in plan]
+                         + [np.zeros(deform.poses.n_joints) for _ in unknown])
+            tu, Vr = deform.run(leaf, t)
+            for r, i in enumerate(unknown, start=len(plan)):
+                state[i].V = Vr[r, : leaves[i].n_vertices]
                 state[i].proven = bool(state[i].check.rest_is_clean)
-            for i, reqs in plan.items():
-                st, s = state[i], searches[i]
-                for r, (key, t) in enumerate(reqs):
-                    if s.done or s.request()[0] != key:
-                        break  # guessed wrong: ask again
-                    s.tell(st.test(t, tu[r, jsl[i]], Vr[r, vsl[i]], key))
+            for r, (i, (key, t_req)) in enumerate(plan):
+                s = searches[i]
+                if s.done or s.request()[0] != key:
+                    continue  # guessed wrong: asked again in the next round
+                n_i, v_i = leaves[i].n_joints, leaves[i].n_vertices
+                s.tell(state[i].test(t_req, tu[r, :n_i], Vr[r, :v_i], key))
         for i, s in searches.items():
             t_new, v_new = state[i].finish(s)
             t_out[k, jsl[i]] = t_new
@@ -284,7 +306,7 @@ class _Leaf:
         """The poses ``search`` will probably ask for, up to one call's worth."""
         copy, reqs = search.copy(), []
         n = len(self.answers)
-        while len(reqs) < _ROWS and (req := copy.request()) is not None:
+        while len(reqs) < _GUESS and (req := copy.request()) is not None:
             reqs.append(req)
             m = n + len(reqs) - 1
             copy.tell(self.last_answers[m] if m < len(self.last_answers) else req[0][1] == 0.0)
@@ -403,28 +425,66 @@ def write_frames(directory: str | os.PathLike, result: Wilt, *, every: int = 1) 
 
 
 def _render(V: np.ndarray, F: np.ndarray, view: np.ndarray, box, size: int):
-    """Flat-shaded orthographic render of one frame (painter's algorithm) as a PIL image."""
-    from PIL import Image, ImageDraw
+    """Flat-shaded orthographic render of one frame as a PIL image.
+
+    A z-buffer rasteriser, vectorised over triangles: every pixel whose centre lies in a
+    triangle (grown by half a pixel, so that slivers leave no holes) takes the colour of the
+    nearest such triangle.
+    """
+    from PIL import Image
 
     W = H = size
-    img = Image.new("RGB", (W, H), (245, 245, 240))
-    draw = ImageDraw.Draw(img)
     X = V @ view.T  # columns: right, up, toward the viewer
     lo, hi = box
     s = 0.9 * size / max(float(np.max(hi - lo)), 1e-9)
     c = 0.5 * (lo + hi)
-    u = (X[:, 0] - c[0]) * s + W / 2
-    v = H / 2 - (X[:, 1] - c[1]) * s
+    px = np.stack([(X[:, 0] - c[0]) * s + W / 2, H / 2 - (X[:, 1] - c[1]) * s], axis=1)
     tri = X[F]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     shade = 0.35 + 0.65 * np.abs(n @ np.array([0.3, 0.5, 0.81]))
-    order = np.argsort(tri[:, :, 2].mean(axis=1))  # far to near
-    uv = np.stack([u, v], axis=1)
-    for fi in order:
-        col = (int(70 * shade[fi]), int(150 * shade[fi]), int(50 * shade[fi]))
-        draw.polygon([tuple(p) for p in uv[F[fi]]], fill=col)
-    return img
+    colour = (shade[:, None] * np.array([70, 150, 50])).astype(np.uint8)
+    tri = np.concatenate([px[F], X[F][:, :, 2:]], axis=2)  # (F, 3, x y z): pixels and depth
+    p0, p1, p2 = tri[:, 0, :2], tri[:, 1, :2], tri[:, 2, :2]
+    area = (p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0])
+    keep = np.abs(area) > 1e-12
+    # pixels of each triangle's bounding box (grown by half a pixel), centres at +0.5
+    pmin = np.floor(np.minimum(np.minimum(p0, p1), p2) - 0.5).astype(np.int64)
+    pmax = np.floor(np.maximum(np.maximum(p0, p1), p2) + 0.5).astype(np.int64)
+    pmin = np.clip(pmin, 0, [W - 1, H - 1])
+    pmax = np.clip(pmax, 0, [W - 1, H - 1])
+    span = np.where(keep[:, None], pmax - pmin + 1, 0)
+    count = span[:, 0] * span[:, 1]
+    t = np.repeat(np.arange(tri.shape[0]), count)
+    local = np.arange(t.size) - np.repeat(np.cumsum(count) - count, count)
+    x = pmin[t, 0] + local % span[t, 0]
+    y = pmin[t, 1] + local // span[t, 0]
+    qx, qy = x + 0.5, y + 0.5
+    # edge functions e = A x + B y + C, positive inside; a pixel within half a pixel of all three
+    # edges is in; its depth interpolates the corners' by the (clipped) edge functions
+    sign = np.sign(area)
+    inside = np.ones(t.size, dtype=bool)
+    w = []
+    for a, b in ((p1, p2), (p2, p0), (p0, p1)):
+        A = -sign * (b[:, 1] - a[:, 1])
+        B = sign * (b[:, 0] - a[:, 0])
+        C = -(A * a[:, 0] + B * a[:, 1])
+        e = A[t] * qx + B[t] * qy + C[t]
+        inside &= e >= (-0.5 * np.hypot(A, B))[t]
+        w.append(e)
+    t = t[inside]
+    x, y = x[inside], y[inside]
+    w0, w1, w2 = (np.clip(e[inside], 0.0, None) for e in w)
+    total = np.maximum(w0 + w1 + w2, 1e-12)
+    z = (w0 * tri[t, 0, 2] + w1 * tri[t, 1, 2] + w2 * tri[t, 2, 2]) / total
+    pix = y * W + x
+    order = np.lexsort((z, pix))  # by pixel, nearest last
+    pix, t = pix[order], t[order]
+    last = np.append(pix[1:] != pix[:-1], True)
+    img = np.empty((H * W, 3), dtype=np.uint8)
+    img[:] = (245, 245, 240)
+    img[pix[last]] = colour[t[last]]
+    return Image.fromarray(img.reshape(H, W, 3))
 
 
 def write_preview(

@@ -223,31 +223,46 @@ def _pieces(tri: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
 # ----------------------------------------------------------------------------- exact test
 
 
-def _segments_cross_triangles(p0, p1, tri) -> np.ndarray:
-    """Whether segments p0→p1 cross triangles ``tri`` (Möller–Trumbore, bounded to the segment)."""
-    d = p1 - p0
-    e1 = tri[:, 1] - tri[:, 0]
-    e2 = tri[:, 2] - tri[:, 0]
-    h = np.cross(d, e2)
-    a = _dot(e1, h)
-    scale = np.sqrt(_dot(d, d) * _dot(e1, e1) * _dot(e2, e2))
-    ok = np.abs(a) > _EPS * np.maximum(scale, _EPS)  # parallel or degenerate: no crossing
-    f = np.where(ok, 1.0 / np.where(ok, a, 1.0), 0.0)
-    s = p0 - tri[:, 0]
-    u = f * _dot(s, h)
-    q = np.cross(s, e1)
-    v = f * _dot(d, q)
-    w = f * _dot(e2, q)
-    return ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (w >= 0) & (w <= 1)
-
-
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of ``(..., 3)`` arrays, without its per-call overhead."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
+def _segments_cross_triangles(p0, p1, tri) -> np.ndarray:
+    """Whether segments p0→p1 cross triangles ``tri`` (Möller–Trumbore, bounded to the segment).
+
+    Written operation for operation as it always was, so that touching pairs (an edge through
+    an edge: barycentric 0 up to rounding) get the same answer as before.
+    """
+    d = p1 - p0
+    e1 = tri[:, 1] - tri[:, 0]
+    e2 = tri[:, 2] - tri[:, 0]
+    h = _cross(d, e2)
+    a = np.einsum("ij,ij->i", e1, h)
+    scale = np.linalg.norm(d, axis=1) * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+    ok = np.abs(a) > _EPS * np.maximum(scale, _EPS)  # parallel or degenerate: no crossing
+    f = np.where(ok, 1.0 / np.where(ok, a, 1.0), 0.0)
+    s = p0 - tri[:, 0]
+    u = f * np.einsum("ij,ij->i", s, h)
+    q = _cross(s, e1)
+    v = f * np.einsum("ij,ij->i", d, q)
+    w = f * np.einsum("ij,ij->i", e2, q)
+    return ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (w >= 0) & (w <= 1)
+
+
 def _one_side(A: np.ndarray, B: np.ndarray, margin: float) -> np.ndarray:
     """Whether all of B's vertices lie strictly (by ``margin`` cm) on one side of A's plane."""
-    n = np.cross(A[:, 1] - A[:, 0], A[:, 2] - A[:, 0])
+    n = _cross(A[:, 1] - A[:, 0], A[:, 2] - A[:, 0])
     tol = margin * np.sqrt(_dot(n, n))
     s0, s1, s2 = (_dot(B[:, k] - A[:, 0], n) for k in range(3))
     return ((s0 > tol) & (s1 > tol) & (s2 > tol)) | ((s0 < -tol) & (s1 < -tol) & (s2 < -tol))
@@ -411,30 +426,41 @@ class MeshCheck:
         of two of its pieces overlap in their union over the poses.
         """
         nf = tri.shape[0]
-        flat = tri.reshape(nf, -1, 3)
-        lo, hi = flat.min(axis=1), flat.max(axis=1)
-        size = (tri.max(axis=2) - tri.min(axis=2)).max(axis=(1, 2))  # largest side in one pose
+        lo = tri.min(axis=1) if tri.shape[1] > 1 else tri[:, 0]  # (F, 3 corners, 3)
+        hi = tri.max(axis=1) if tri.shape[1] > 1 else tri[:, 0]
+        lo = np.minimum(np.minimum(lo[:, 0], lo[:, 1]), lo[:, 2])
+        hi = np.maximum(np.maximum(hi[:, 0], hi[:, 1]), hi[:, 2])
+        idx = np.arange(nf)
+        if active is not None:  # only triangles reaching the region of the active ones can pair
+            active = np.asarray(active, dtype=bool)
+            a_lo, a_hi = lo[active].min(axis=0), hi[active].max(axis=0)
+            near = np.ones(nf, dtype=bool)
+            for d in range(3):
+                near &= (lo[:, d] <= a_hi[d]) & (hi[:, d] >= a_lo[d])
+            idx = np.flatnonzero(near)
+            tri, lo, hi, active = tri[idx], lo[idx], hi[idx], active[idx]
+        # largest side of each triangle in one pose
+        side = np.maximum(np.maximum(tri[:, :, 0] - tri[:, :, 1], tri[:, :, 1] - tri[:, :, 2]),
+                          tri[:, :, 2] - tri[:, :, 0])
+        side = np.maximum(side, -np.minimum(np.minimum(tri[:, :, 0] - tri[:, :, 1],
+                                                       tri[:, :, 1] - tri[:, :, 2]),
+                                            tri[:, :, 2] - tri[:, :, 0]))
+        size = side.max(axis=(1, 2))
         extent = float((hi.max(axis=0) - lo.min(axis=0)).max())
         cell = max(_CELL * float(np.median(size)), extent / 2048.0, 1e-9)
         long_ = size > _PIECE * cell
-        n_plain = nf - int(long_.sum())
-        if n_plain < nf:
+        n_plain = idx.size - int(long_.sum())
+        if n_plain < idx.size:
             pt, po = _pieces(tri[long_], _PIECE * cell)
             pf = pt.reshape(pt.shape[0], -1, 3)
             plain = np.flatnonzero(~long_)
             lo = np.concatenate([lo[plain], pf.min(axis=1)])
             hi = np.concatenate([hi[plain], pf.max(axis=1)])
-            owner = np.concatenate([plain, np.flatnonzero(long_)[po]])
+            owner = idx[np.concatenate([plain, np.flatnonzero(long_)[po]])]
+            act = None if active is None else np.concatenate([active[plain], active[long_][po]])
         else:
-            owner = np.arange(nf)
-        act = None if active is None else np.asarray(active)[owner]
-        if act is not None:  # only boxes reaching the region of the active ones can pair
-            a_lo, a_hi = lo[act].min(axis=0), hi[act].max(axis=0)
-            near = np.ones(lo.shape[0], dtype=bool)
-            for d in range(3):
-                near &= (lo[:, d] <= a_hi[d]) & (hi[:, d] >= a_lo[d])
-            if not near.all():
-                lo, hi, owner, act = lo[near], hi[near], owner[near], act[near]
+            owner = idx
+            act = active
 
         def keep(i, j):
             a, b = owner[i], owner[j]
@@ -457,7 +483,7 @@ class MeshCheck:
             i, j = _grid_pairs(lo, hi, cell, keep=keep, active=act)
         a, b = owner[i], owner[j]
         a, b = np.minimum(a, b), np.maximum(a, b)
-        if n_plain < nf or big.any():  # pieces of one triangle meet another several times
+        if n_plain < idx.size or big.any():  # pieces of one triangle meet another several times
             code = np.unique(a * nf + b)
             a, b = code // nf, code % nf
         if bodies is not None:

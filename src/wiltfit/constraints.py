@@ -32,7 +32,8 @@ from jaxtyping import Array, ArrayLike, Float, Int
 from ._errors import WiltfitError
 from .kinematics import _as_down, _safe_norm, bone_rotation, check_tree, depth_levels
 
-__all__ = ["apply_constraints", "constrained_pose", "constraint_residuals", "angle_triples"]
+__all__ = ["apply_constraints", "constrained_pose", "constraint_residuals", "angle_triples",
+           "stacked_plans", "pose_with_plan"]
 
 # Bisection steps on t per joint: 2^-16 (1.5e-5) of the requested t, below anything visible;
 # the result is safe whatever the count (only safe values are ever kept).
@@ -115,7 +116,9 @@ def constrained_pose(
 
     At ``t_i = 0`` a joint moves rigidly with its parent, which is safe whenever the rest pose is;
     the result therefore satisfies both constraints for any request if the rest skeleton does.
-    Pure JAX (the tree is static): ``jit``, ``vmap`` over frames.
+    Pure JAX (the tree is static): ``jit``, ``vmap`` over frames. A level's bisection runs only
+    while one of its joints needs it (a ``while_loop``: forward-mode derivatives only — the cut
+    ``t`` is piecewise constant anyway; fitting uses :func:`constraint_residuals`).
 
     Parameters
     ----------
@@ -246,6 +249,63 @@ def _plan(rest: np.ndarray, parent: np.ndarray, grand: np.ndarray, droop: bool) 
     return plan
 
 
+def stacked_plans(skeletons, *, max_droop_cm=None, min_angle_deg=None):
+    """The plans of several skeletons, padded to one shape and stacked on a first axis.
+
+    ``skeletons`` are ``(rest, parent, vein)`` triples. Returns ``(plan, n, limits)``: ``plan``
+    a dict of arrays with a leading skeleton axis, ``n`` the padded joint count (a skeleton's
+    joints come first, then padding; ``t`` of shape ``(n,)``), and ``limits`` the
+    ``(max_droop, cos_min)`` for :func:`pose_with_plan`. One traced program then poses any of the
+    skeletons, e.g. all leaves of a plant under one ``vmap``.
+    """
+    max_droop_cm, min_angle_deg = _check_limits(max_droop_cm, min_angle_deg)
+    cos_min = None if min_angle_deg is None else math.cos(math.radians(min_angle_deg))
+    plans = []
+    for rest, parent, vein in skeletons:
+        rest = np.asarray(rest, dtype=float)
+        parent = check_tree(parent)
+        grand = np.full(parent.shape[0], -1, dtype=np.int64)
+        if min_angle_deg is not None:
+            tri = angle_triples(parent, vein)
+            grand[tri[:, 2]] = tri[:, 0]
+        plans.append((parent.shape[0], _plan(rest, parent, grand, max_droop_cm is not None)))
+    n = max(k for k, _ in plans)
+    L = max(p["idx"].shape[0] for _, p in plans)
+    w = max(p["idx"].shape[1] for _, p in plans)
+    out = {key: [] for key in plans[0][1]}
+    for k, p in plans:
+        lv, wd = p["idx"].shape
+        idx = np.full((L, w), n, dtype=np.int64)
+        idx[:lv, :wd] = np.where(p["idx"] == k, n, p["idx"])  # one dummy joint for all: n
+        out["idx"].append(idx)
+        for key, fill in (("par", 0), ("grand", -1)):
+            a = np.full((L, w), fill, dtype=np.int64)
+            a[:lv, :wd] = p[key]
+            out[key].append(a)
+        rest = np.repeat(p["rest"][:1], n + 1, axis=0)
+        rest[:k] = p["rest"][:k]
+        rest[n] = p["rest"][k]
+        out["rest"].append(rest)
+        if "off" in p:
+            S = max(q["off"].shape[2] for _, q in plans)
+            off = np.zeros((L, w, S, 3))
+            mask = np.zeros((L, w, S), dtype=bool)
+            off[:lv, :wd, : p["off"].shape[2]] = p["off"]
+            mask[:lv, :wd, : p["mask"].shape[2]] = p["mask"]
+            out["off"].append(off)
+            out["mask"].append(mask)
+    return {key: np.stack(v) for key, v in out.items()}, n, (max_droop_cm, cos_min)
+
+
+def pose_with_plan(plan: dict, t, down, limits):
+    """:func:`constrained_pose` from one (unstacked) plan of :func:`stacked_plans`.
+
+    ``plan`` may be traced (e.g. one skeleton picked from the stack inside ``vmap``); ``t`` is
+    ``(n,)`` padded, ``down`` a unit vector. Returns ``(t, positions, rotations)`` padded to ``n``.
+    """
+    return _apply_plan(plan, t, down, *limits)
+
+
 def _apply_plan(plan: dict, t, d, max_droop, cos_min):
     dtype = t.dtype
     n = t.shape[0]
@@ -289,17 +349,24 @@ def _apply_plan(plan: dict, t, d, max_droop, cos_min):
 
         t_req = t_ext[idx]
 
-        def body(_, lohi):
-            lo, hi = lohi
-            mid = 0.5 * (lo + hi)
-            s = safe(mid)
-            return jnp.where(s, mid, lo), jnp.where(s, hi, mid)
-
         if max_droop is None and cos_min is None:
             t_i = t_req
         else:
-            lo, _ = jax.lax.fori_loop(0, _BISECT_STEPS, body, (jnp.zeros_like(t_req), t_req))
-            t_i = jnp.where(safe(t_req), t_req, lo)
+            # bisect only while some joint of the level needs it: most levels of most frames
+            # meet the constraints as requested (under vmap the loop runs while any pose needs it)
+            need = ~safe(t_req) & (idx < n)
+
+            def more(c):
+                return (c[0] < _BISECT_STEPS) & jnp.any(need)
+
+            def body(c):
+                i, lo, hi = c
+                mid = 0.5 * (lo + hi)
+                s = safe(mid)
+                return i + 1, jnp.where(s, mid, lo), jnp.where(s, hi, mid)
+
+            _, lo, _ = jax.lax.while_loop(more, body, (0, jnp.zeros_like(t_req), t_req))
+            t_i = jnp.where(need, lo, t_req)
         delta = bone_rotation(v, t_i, d, fwd)
         P = P.at[idx].set(Pp + jnp.einsum("kij,kj->ki", delta, v))
         R = R.at[idx].set(delta @ Rp)

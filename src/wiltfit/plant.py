@@ -28,7 +28,7 @@ from .constraints import constrained_pose
 from .deform import skin
 from .kinematics import check_tree
 
-__all__ = ["LeafInstance", "Plant", "strip_leaf", "cucumber_plant"]
+__all__ = ["LeafInstance", "LeafPoses", "Plant", "strip_leaf", "cucumber_plant"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -222,6 +222,24 @@ def strip_leaf(
 
 
 @dataclass(frozen=True, eq=False)
+class LeafPoses:
+    """Leaves of a plant posed through one program (:meth:`Plant.leaf_poses`).
+
+    ``pure(leaf, t)`` is the traced function; calling the object runs it jitted.
+    """
+
+    pure: object
+    n_joints: int
+    n_vertices: int
+
+    def __post_init__(self):
+        object.__setattr__(self, "_jit", jax.jit(self.pure))
+
+    def __call__(self, leaf, t):
+        return self._jit(leaf, t)
+
+
+@dataclass(frozen=True, eq=False)
 class Plant:
     """Leaf instances on a stem.
 
@@ -246,6 +264,8 @@ class Plant:
         if not (self.stem_height_cm >= 0 and self.stem_radius_cm > 0):
             raise WiltfitError("stem_height_cm must be >= 0 and stem_radius_cm > 0")
         object.__setattr__(self, "leaves", leaves)
+        object.__setattr__(self, "_leaf_poses", {})  # compiled poses, by constraint limits
+        object.__setattr__(self, "_cache", {})
 
     @property
     def n_joints(self) -> int:
@@ -265,15 +285,17 @@ class Plant:
         return [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:])]
 
     def stem(self):
-        """The static stem as a ``trimesh.Trimesh`` (world, cm), or ``None``."""
+        """The static stem as a ``trimesh.Trimesh`` (world, cm), or ``None``. A new copy."""
         if self.stem_height_cm <= 0:
             return None
-        import trimesh
+        if "stem" not in self._cache:  # built once: every frame of an animation asks for it
+            import trimesh
 
-        s = trimesh.creation.cylinder(radius=self.stem_radius_cm, height=self.stem_height_cm,
-                                      sections=12)
-        s.apply_translation([0.0, 0.0, self.stem_height_cm / 2])
-        return s
+            s = trimesh.creation.cylinder(radius=self.stem_radius_cm, height=self.stem_height_cm,
+                                          sections=12)
+            s.apply_translation([0.0, 0.0, self.stem_height_cm / 2])
+            self._cache["stem"] = s
+        return self._cache["stem"].copy()
 
     @property
     def leaf_faces(self) -> Int[np.ndarray, "F 3"]:
@@ -306,21 +328,76 @@ class Plant:
 
         ``t`` is ``(n_joints,)`` (leaves concatenated), ``t_used`` the same after the hard
         constraints, ``vertices`` all leaf vertices ``(V, 3)`` in world cm. Pure JAX: wrap in
-        ``jax.vmap`` for many frames at once.
+        ``jax.vmap`` for many frames at once. All leaves go through one program
+        (:meth:`leaf_poses`), which compiles as fast as one leaf.
         """
-        parts = [(x.leaf_deformer(max_droop_cm=max_droop_cm, min_angle_deg=min_angle_deg),
-                  np.asarray(x.rotation), np.asarray(x.position)) for x in self.leaves]
-        slices = self.joint_slices
+        poses = self.leaf_poses(max_droop_cm=max_droop_cm, min_angle_deg=min_angle_deg)
+        n = poses.n_joints
+        ids = np.arange(len(self.leaves))
+        t_leaf = np.concatenate([np.full(x.n_joints, i) for i, x in enumerate(self.leaves)])
+        t_slot = np.concatenate([np.arange(x.n_joints) for x in self.leaves])
+        v_leaf = np.concatenate([np.full(x.n_vertices, i) for i, x in enumerate(self.leaves)])
+        v_slot = np.concatenate([np.arange(x.n_vertices) for x in self.leaves])
+        pose = poses.pure
 
         def f(t):
-            ts, vs = [], []
-            for (g, R, p), sl in zip(parts, slices):
-                tu, v = g(t[sl])
-                ts.append(tu)
-                vs.append(p + v @ R.T)
-            return jnp.concatenate(ts), jnp.concatenate(vs)
+            t = jnp.asarray(t)
+            padded = jnp.zeros((ids.size, n), dtype=t.dtype).at[t_leaf, t_slot].set(t)
+            tu, V = pose(ids, padded)
+            return tu[t_leaf, t_slot], V[v_leaf, v_slot]
 
         return jax.jit(f)
+
+    def leaf_poses(self, *, max_droop_cm: float | None = None, min_angle_deg: float | None = None):
+        """Any leaves of the plant in any poses at once, through one program.
+
+        Returns a :class:`LeafPoses`: ``poses(leaf, t) -> (t_used, vertices)`` for ``leaf (m,)``
+        int (which leaf each pose is of) and ``t (m, n_joints)`` (each leaf's ``t`` padded to
+        the plant's largest leaf); ``t_used`` has the same shape, ``vertices (m, n_vertices, 3)``
+        world cm (padded to the largest leaf too). The leaves' skeletons, meshes and placements
+        are data of one traced leaf program, so it compiles once for every leaf; calls of one
+        shape ``m`` reuse it. The same limits give the same object (compiled once per plant).
+        """
+        from .constraints import pose_with_plan, stacked_plans
+
+        key = (max_droop_cm, min_angle_deg)
+        if key in self._leaf_poses:
+            return self._leaf_poses[key]
+
+        leaves = self.leaves
+        plan, n, limits = stacked_plans([(x.rest, x.parent, x.vein) for x in leaves],
+                                        max_droop_cm=max_droop_cm, min_angle_deg=min_angle_deg)
+        nv = max(x.n_vertices for x in leaves)
+        k = max(x.joints.shape[1] for x in leaves)
+        X = np.zeros((len(leaves), nv, 3))
+        J = np.zeros((len(leaves), nv, k), dtype=np.int64)
+        W = np.zeros((len(leaves), nv, k))
+        rest = np.zeros((len(leaves), n, 3))
+        for i, x in enumerate(leaves):  # padding vertices have no weight: they stay at 0
+            X[i, : x.n_vertices] = x.vertices
+            J[i, : x.n_vertices, : x.joints.shape[1]] = x.joints
+            W[i, : x.n_vertices, : x.joints.shape[1]] = x.weights
+            rest[i, : x.n_joints] = x.rest
+        down = np.stack([x.down / np.linalg.norm(x.down) for x in leaves])
+        R = np.stack([x.rotation for x in leaves])
+        p = np.stack([x.position for x in leaves])
+
+        plan = {key: jnp.asarray(a) for key, a in plan.items()}
+        down, R, p = jnp.asarray(down), jnp.asarray(R), jnp.asarray(p)
+        X, J, W, rest = jnp.asarray(X), jnp.asarray(J), jnp.asarray(W), jnp.asarray(rest)
+
+        def one(i, t):
+            t_used, P, Rj = pose_with_plan({key: a[i] for key, a in plan.items()}, t,
+                                           down[i].astype(t.dtype), limits)
+            v = skin(P, Rj, rest[i], X[i], J[i], W[i])
+            return t_used, p[i] + v @ R[i].T
+
+        def pure(leaf, t):
+            return jax.vmap(one)(jnp.asarray(leaf), jnp.asarray(t))
+
+        poses = LeafPoses(pure=pure, n_joints=n, n_vertices=nv)
+        self._leaf_poses[key] = poses
+        return poses
 
     def mesh(self, leaf_vertices: Float[np.ndarray, "V 3"] | None = None):
         """The plant as one ``trimesh.Trimesh`` (leaves then stem) for given leaf vertices."""

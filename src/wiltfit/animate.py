@@ -72,7 +72,7 @@ _SLOTS = 12
 _GUESS = 5
 # Consecutive requested frames checked for self-intersection with one broad phase, when nothing
 # pierced lately.
-_WINDOW = 8
+_WINDOW = 4
 # Resolution of the collision cut: a move is cut back to a multiple of 2**-_CUT_STEPS of itself.
 _CUT_STEPS = 6
 
@@ -243,6 +243,8 @@ class _Leaf:
         self._tri_joint = leaf.vertex_joint[leaf.faces]  # (F, 3): what culprit_joints reads
         self.V_frames, self.t_frames = V_frames, t_frames  # the requested frames, posed
         self.windows = {}  # frame -> its piercing pairs, from a window check
+        self.partial = {}  # frame -> its piercing pairs with a triangle outside partial_blame
+        self.partial_blame = np.zeros(leaf.n_joints, dtype=bool)
         self.t = np.zeros(leaf.n_joints)
         self.V = None  # mesh of self.t; None: not yet posed (t = 0)
         self.proven = False  # whether self.V was checked free of self-intersection
@@ -261,17 +263,23 @@ class _Leaf:
 
         V, t = self.V_frames[k], self.t_frames[k]
         check, parent = self.check, self.leaf.parent
+        stop = min(k + _WINDOW, self.V_frames.shape[0])
         if k in self.windows:
             hits = self.windows.pop(k)
         else:
             known = self.suspects[check.pierce(V, self.suspects)] if self.suspects.shape[0] else None
             if known is not None and known.shape[0]:
+                # only pairs with a triangle of a joint not yet blamed can add a culprit: those
+                # pairs of this frame and the next ones at once, while the blame holds
                 blamed = _ancestors(parent, self._tri_joint[known].ravel())
-                free = ~blamed[self._tri_joint].all(axis=1)
-                more = check.pairs(V, t=t, changed=free) if free.any() else known[:0]
-                hits = np.concatenate([known, more])
+                if k not in self.partial or (self.partial_blame & ~blamed).any():
+                    free = ~blamed[self._tri_joint].all(axis=1)
+                    found = check.pairs_many(self.V_frames[k:stop], self.t_frames[k:stop],
+                                             changed=free)
+                    self.partial = dict(zip(range(k, stop), found))
+                    self.partial_blame = blamed
+                hits = np.concatenate([known, self.partial.pop(k)])
             else:  # nothing known: check this frame and the next ones at once
-                stop = min(k + _WINDOW, self.V_frames.shape[0])
                 found = check.pairs_many(self.V_frames[k:stop], self.t_frames[k:stop])
                 self.windows.update(zip(range(k + 1, stop), found[1:]))
                 hits = found[0]
@@ -427,9 +435,8 @@ def write_frames(directory: str | os.PathLike, result: Wilt, *, every: int = 1) 
 def _render(V: np.ndarray, F: np.ndarray, view: np.ndarray, box, size: int):
     """Flat-shaded orthographic render of one frame as a PIL image.
 
-    A z-buffer rasteriser, vectorised over triangles: every pixel whose centre lies in a
-    triangle (grown by half a pixel, so that slivers leave no holes) takes the colour of the
-    nearest such triangle.
+    A z-buffer rasteriser, vectorised over triangles: every pixel whose centre lies within half
+    a pixel of a triangle (so that slivers leave no holes) takes the colour of the nearest one.
     """
     from PIL import Image
 
@@ -444,41 +451,45 @@ def _render(V: np.ndarray, F: np.ndarray, view: np.ndarray, box, size: int):
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     shade = 0.35 + 0.65 * np.abs(n @ np.array([0.3, 0.5, 0.81]))
     colour = (shade[:, None] * np.array([70, 150, 50])).astype(np.uint8)
-    tri = np.concatenate([px[F], X[F][:, :, 2:]], axis=2)  # (F, 3, x y z): pixels and depth
-    p0, p1, p2 = tri[:, 0, :2], tri[:, 1, :2], tri[:, 2, :2]
+    p0, p1, p2 = px[F[:, 0]], px[F[:, 1]], px[F[:, 2]]
     area = (p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0])
-    keep = np.abs(area) > 1e-12
-    # pixels of each triangle's bounding box (grown by half a pixel), centres at +0.5
-    pmin = np.floor(np.minimum(np.minimum(p0, p1), p2) - 0.5).astype(np.int64)
-    pmax = np.floor(np.maximum(np.maximum(p0, p1), p2) + 0.5).astype(np.int64)
-    pmin = np.clip(pmin, 0, [W - 1, H - 1])
-    pmax = np.clip(pmax, 0, [W - 1, H - 1])
+    keep = np.abs(area) > 1e-9
+    sign = np.where(area < 0, -1.0, 1.0)
+    # per triangle: its edges as e = A x + B y + C, the signed distance in pixels (positive
+    # inside), and its depth as a plane z = D x + E y + G
+    coef = np.empty((F.shape[0], 4, 3))
+    for k, (a, b) in enumerate(((p1, p2), (p2, p0), (p0, p1))):
+        A, B = -sign * (b[:, 1] - a[:, 1]), sign * (b[:, 0] - a[:, 0])
+        norm = np.maximum(np.hypot(A, B), 1e-12)
+        coef[:, k] = np.stack([A, B, -(A * a[:, 0] + B * a[:, 1])], axis=1) / norm[:, None]
+    z0, z1, z2 = tri[:, 0, 2], tri[:, 1, 2], tri[:, 2, 2]
+    inv = np.where(keep, 1.0 / np.where(keep, area, 1.0), 0.0)
+    D = ((z1 - z0) * (p2[:, 1] - p0[:, 1]) - (z2 - z0) * (p1[:, 1] - p0[:, 1])) * inv
+    E = ((z2 - z0) * (p1[:, 0] - p0[:, 0]) - (z1 - z0) * (p2[:, 0] - p0[:, 0])) * inv
+    coef[:, 3] = np.stack([D, E, z0 - D * p0[:, 0] - E * p0[:, 1]], axis=1)
+    coef = coef.astype(np.float32)
+    # the pixels of each triangle's box, grown by half a pixel; centres at +0.5
+    pmin = np.clip(np.floor(np.minimum(np.minimum(p0, p1), p2) - 0.5), 0, size - 1).astype(np.int32)
+    pmax = np.clip(np.floor(np.maximum(np.maximum(p0, p1), p2) + 0.5), 0, size - 1).astype(np.int32)
     span = np.where(keep[:, None], pmax - pmin + 1, 0)
     count = span[:, 0] * span[:, 1]
-    t = np.repeat(np.arange(tri.shape[0]), count)
-    local = np.arange(t.size) - np.repeat(np.cumsum(count) - count, count)
-    x = pmin[t, 0] + local % span[t, 0]
-    y = pmin[t, 1] + local // span[t, 0]
-    qx, qy = x + 0.5, y + 0.5
-    # edge functions e = A x + B y + C, positive inside; a pixel within half a pixel of all three
-    # edges is in; its depth interpolates the corners' by the (clipped) edge functions
-    sign = np.sign(area)
+    t = np.repeat(np.arange(F.shape[0], dtype=np.int32), count)
+    local = np.arange(t.size, dtype=np.int32) - np.repeat((np.cumsum(count) - count).astype(np.int32), count)
+    sx = span[t, 0]
+    x = pmin[t, 0] + local % sx
+    y = pmin[t, 1] + local // sx
+    qx, qy = x.astype(np.float32) + 0.5, y.astype(np.float32) + 0.5
+    ct = coef[t]  # (samples, 4, 3)
     inside = np.ones(t.size, dtype=bool)
-    w = []
-    for a, b in ((p1, p2), (p2, p0), (p0, p1)):
-        A = -sign * (b[:, 1] - a[:, 1])
-        B = sign * (b[:, 0] - a[:, 0])
-        C = -(A * a[:, 0] + B * a[:, 1])
-        e = A[t] * qx + B[t] * qy + C[t]
-        inside &= e >= (-0.5 * np.hypot(A, B))[t]
-        w.append(e)
-    t = t[inside]
-    x, y = x[inside], y[inside]
-    w0, w1, w2 = (np.clip(e[inside], 0.0, None) for e in w)
-    total = np.maximum(w0 + w1 + w2, 1e-12)
-    z = (w0 * tri[t, 0, 2] + w1 * tri[t, 1, 2] + w2 * tri[t, 2, 2]) / total
-    pix = y * W + x
-    order = np.lexsort((z, pix))  # by pixel, nearest last
+    for k in range(3):
+        inside &= ct[:, k, 0] * qx + ct[:, k, 1] * qy + ct[:, k, 2] >= -0.5
+    ct, t, qx, qy = ct[inside], t[inside], qx[inside], qy[inside]
+    z = ct[:, 3, 0] * qx + ct[:, 3, 1] * qy + ct[:, 3, 2]
+    pix = (y[inside] * W + x[inside]).astype(np.int64)
+    # nearest last within each pixel: one sort on (pixel, depth rank)
+    rank = np.empty(z.size, dtype=np.int64)
+    rank[np.argsort(z, kind="stable")] = np.arange(z.size)
+    order = np.argsort(pix * (z.size + 1) + rank)
     pix, t = pix[order], t[order]
     last = np.append(pix[1:] != pix[:-1], True)
     img = np.empty((H * W, 3), dtype=np.uint8)

@@ -271,11 +271,15 @@ def _one_side(A: np.ndarray, B: np.ndarray, margin: float) -> np.ndarray:
 def _pierce(A: np.ndarray, B: np.ndarray, margin: float) -> np.ndarray:
     """Whether triangles ``A[k]`` and ``B[k]`` (``(n, 3, 3)``) intersect (an edge crosses)."""
     hit = np.zeros(A.shape[0], dtype=bool)
-    near = ~(_one_side(A, B, margin) | _one_side(B, A, margin))
-    if not near.any():
-        return hit
-    A, B = A[near], B[near]
+    near = slice(None)
+    if A.shape[0] > 256:  # on few pairs the rejection costs more calls than it saves
+        near = ~(_one_side(A, B, margin) | _one_side(B, A, margin))
+        if not near.any():
+            return hit
+        A, B = A[near], B[near]
     m = A.shape[0]
+    if m == 0:
+        return hit
     # the six edge tests at once: A's edges against B, then B's against A
     p0 = np.concatenate([A[:, 0], A[:, 1], A[:, 2], B[:, 0], B[:, 1], B[:, 2]])
     p1 = np.concatenate([A[:, 1], A[:, 2], A[:, 0], B[:, 1], B[:, 2], B[:, 0]])
@@ -320,6 +324,7 @@ class MeshCheck:
         self.faces = F
         self.n_vertices = nv
         nf = F.shape[0]
+        self._size = None if rest is None else max(float(np.ptp(np.asarray(rest, dtype=float), axis=0).max()), 1e-12)
         self._dense = None
         if nf <= _DENSE_LIMIT:  # the pairs sharing a vertex, as one table
             order = np.argsort(F.ravel(), kind="stable")
@@ -516,10 +521,12 @@ class MeshCheck:
         return c[_pierce(tri[c[:, 0]], tri[c[:, 1]], self._margin(V))]
 
     def pairs_many(self, vertices: Float[np.ndarray, "s V 3"],
-                   t: Float[np.ndarray, "s n"] | None = None) -> list[np.ndarray]:
+                   t: Float[np.ndarray, "s n"] | None = None,
+                   changed: np.ndarray | None = None) -> list[np.ndarray]:
         """:meth:`pairs` of ``s`` poses, with one broad phase over all of them.
 
-        Cheaper than ``s`` calls for poses close to each other (consecutive frames).
+        Cheaper than ``s`` calls for poses close to each other (consecutive frames). ``t`` and
+        ``changed`` as in :meth:`pairs`; ``changed (F,)`` holds for every pose.
         """
         Vs = np.asarray(vertices, dtype=float)
         if Vs.ndim != 3 or Vs.shape[1:] != (self.n_vertices, 3):
@@ -530,8 +537,10 @@ class MeshCheck:
         if t is not None and self._joints is not None and self._rigid:
             bodies = np.stack([self.bodies(tk) for tk in np.asarray(t)])
             active = np.any([_outside_largest(b) for b in bodies], axis=0)
-            if not active.any():
-                return [np.zeros((0, 2), dtype=np.int64) for _ in range(s)]
+        if changed is not None:
+            active = np.asarray(changed, dtype=bool)
+        if active is not None and not active.any():
+            return [np.zeros((0, 2), dtype=np.int64) for _ in range(s)]
         cand = self.candidates(np.moveaxis(tri, 0, 1), bodies=bodies, active=active)
         out = []
         a, b = cand[:, 0], cand[:, 1]
@@ -561,9 +570,11 @@ class MeshCheck:
         A, B = V[self.faces[pairs[:, 0]]], V[self.faces[pairs[:, 1]]]
         return _pierce(A, B, self._margin(V))
 
-    @staticmethod
-    def _margin(V: np.ndarray) -> float:
-        return _SIDE_MARGIN * max(float(np.ptp(V, axis=0).max()), 1e-12)
+    def _margin(self, V: np.ndarray) -> float:
+        # relative to the mesh's size, which deformation barely changes: measured once
+        if self._size is None:
+            self._size = max(float(np.ptp(V, axis=0).max()), 1e-12)
+        return _SIDE_MARGIN * self._size
 
 
 def _outside_largest(bodies: np.ndarray) -> np.ndarray:

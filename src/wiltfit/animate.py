@@ -169,186 +169,279 @@ def _avoid_self_intersection(plant, T, t_used, V, deform, *, progress):
     """Frame after frame, cut every leaf's piercing move back (see :func:`wilt`).
 
     The answer is :func:`wiltfit.collision.avoid_self_intersection`'s for every leaf of every
-    frame (a search from the leaf's last safe pose whenever the requested pose pierces), found
-    with less work (:class:`_Leaf` for one leaf's share):
-
-    * a pose is first tested on the pairs that pierced lately — one of them piercing again
-      proves it unsafe;
-    * the culprit joints of a requested pose that pierces are found from those pairs and a test
-      of only the triangles carried by joints not blamed yet;
-    * where nothing pierced lately, the requested frames are checked a window at a time;
-    * the poses a leaf's search will probably ask for — guessed from the answers of its previous
-      search — are deformed for all leaves in one call;
-    * a full test skips the triangles that did not move since the leaf's last safe pose.
+    frame (a search from the leaf's last safe pose whenever its requested pose pierces), found
+    with less work (:class:`_Avoidance`).
     """
     from tqdm.auto import tqdm
 
-    from .collision import CutBack
-
-    leaves = plant.leaves
-    jsl, vsl = plant.joint_slices, plant.vertex_slices
-    n_frames = T.shape[0]
-    state = [_Leaf(x, V[:, s], t_used[:, j]) for x, s, j in zip(leaves, vsl, jsl)]
-    t_out, V_out = t_used.copy(), V.copy()
-    cuts = np.zeros((n_frames, len(leaves)), dtype=bool)
-    for k in tqdm(range(n_frames), desc="self-intersection", unit="frame", disable=not progress):
-        searches = {}
-        for i, st in enumerate(state):
-            culprits = st.requested(k, T[k, jsl[i]])
-            if culprits is None:  # the requested pose is safe
-                st.safe(t_used[k, jsl[i]], V[k, vsl[i]])
-            else:
-                searches[i] = CutBack(st.t, T[k, jsl[i]], culprits, _CUT_STEPS)
-        while any(not s.done for s in searches.values()):
-            plan = [(i, req) for i, s in searches.items() if not s.done
-                    for req in state[i].guess(s)]
-            unknown = [i for i in searches if state[i].V is None]  # t = 0, not yet posed
-            leaf = np.array([i for i, _ in plan] + unknown)
-            t = np.stack([deform.leaf_t(i, req[1]) for i, req in plan]
-                         + [np.zeros(deform.poses.n_joints) for _ in unknown])
-            tu, Vr = deform.run(leaf, t)
-            for r, i in enumerate(unknown, start=len(plan)):
-                state[i].V = Vr[r, : leaves[i].n_vertices]
-                state[i].proven = bool(state[i].check.rest_is_clean)
-            for r, (i, (key, t_req)) in enumerate(plan):
-                s = searches[i]
-                if s.done or s.request()[0] != key:
-                    continue  # guessed wrong: asked again in the next round
-                n_i, v_i = leaves[i].n_joints, leaves[i].n_vertices
-                s.tell(state[i].test(t_req, tu[r, :n_i], Vr[r, :v_i], key))
-        for i, s in searches.items():
-            t_new, v_new = state[i].finish(s)
-            t_out[k, jsl[i]] = t_new
-            V_out[k, vsl[i]] = v_new
-            cuts[k, i] = True
-    return t_out, V_out, cuts
+    run = _Avoidance(plant, T, t_used, V, deform)
+    for k in tqdm(range(T.shape[0]), desc="self-intersection", unit="frame", disable=not progress):
+        run.frame(k)
+    return run.t_out, run.V_out, run.cuts
 
 
-class _Leaf:
-    """One leaf's share of :func:`_avoid_self_intersection`.
+class _Avoidance:
+    """The frame-by-frame search of :func:`_avoid_self_intersection`, all leaves together.
 
-    Keeps the leaf's last safe pose (``t``, ``V``), the pairs that pierced lately (most recent
-    first), the piercing pairs of requested frames already checked in a window, and the answers
-    of its last search (to guess the next one's).
+    The plant is one :class:`wiltfit.collision.MeshCheck` whose leaves never pair, so that every
+    test covers all leaves at once. Per leaf it keeps the last safe pose, the pairs that pierced
+    lately (most recent first) and the answers of its last search. With that:
+
+    * a pose is first tested on the pairs that pierced lately — one of them piercing again proves
+      it unsafe;
+    * the culprit joints of a requested frame that pierces are found from those pairs and a test
+      of only the triangles carried by joints not blamed yet (only such pairs can add a culprit),
+      done for the next few frames at once while the blame holds; where nothing pierced lately,
+      the requested frames are checked a window at a time;
+    * the poses a search will probably ask for — guessed from the answers of the leaf's previous
+      search — are deformed for all leaves in one call;
+    * a test skips the triangles that did not move since the leaf's last safe pose.
     """
 
     _MAX_SUSPECTS = 1000
 
-    def __init__(self, leaf, V_frames, t_frames):
+    def __init__(self, plant, T, t_used, V, deform):
         from .collision import MeshCheck
 
-        self.leaf = leaf
-        self.check = MeshCheck(leaf.faces, n_vertices=leaf.n_vertices, joints=leaf.joints,
-                               weights=leaf.weights, parent=leaf.parent, rest=leaf.vertices)
-        self._tri_joint = leaf.vertex_joint[leaf.faces]  # (F, 3): what culprit_joints reads
-        self.V_frames, self.t_frames = V_frames, t_frames  # the requested frames, posed
-        self.windows = {}  # frame -> its piercing pairs, from a window check
-        self.partial = {}  # frame -> its piercing pairs with a triangle outside partial_blame
-        self.partial_blame = np.zeros(leaf.n_joints, dtype=bool)
-        self.t = np.zeros(leaf.n_joints)
-        self.V = None  # mesh of self.t; None: not yet posed (t = 0)
-        self.proven = False  # whether self.V was checked free of self-intersection
-        self.suspects = np.zeros((0, 2), dtype=np.int64)
-        self.answers, self.last_answers, self.tried = [], [], {}
+        leaves = plant.leaves
+        self.plant, self.T, self.t_used, self.V, self.deform = plant, T, t_used, V, deform
+        self.jsl, self.vsl = plant.joint_slices, plant.vertex_slices
+        self.foff = np.cumsum([0] + [x.n_faces for x in leaves])
+        joff = [s.start for s in self.jsl]
+        self.parent = np.concatenate([np.where(x.parent >= 0, x.parent + o, -1)
+                                      for x, o in zip(leaves, joff)])
+        self.check = MeshCheck(
+            plant.leaf_faces, n_vertices=V.shape[1],
+            joints=np.concatenate([x.joints + o for x, o in zip(leaves, joff)]),
+            weights=np.concatenate([x.weights for x in leaves]), parent=self.parent,
+            rest=plant.rest_vertices(),
+            part=np.concatenate([np.full(x.n_faces, i) for i, x in enumerate(leaves)]))
+        # the joint each vertex mostly follows (what culprit_joints reads), per triangle
+        self.tri_joint = np.concatenate([x.vertex_joint + o for x, o in zip(leaves, joff)])[
+            plant.leaf_faces]
+        n = len(leaves)
+        self.t_out, self.V_out = t_used.copy(), V.copy()
+        self.cuts = np.zeros((T.shape[0], n), dtype=bool)
+        # per leaf: last safe pose (t, V; None: t = 0 not yet posed) and whether it was tested
+        self.safe_t = [np.zeros(x.n_joints) for x in leaves]
+        self.safe_V = [None] * n
+        self.proven = [False] * n
+        self.suspects = [np.zeros((0, 2), dtype=np.int64) for _ in leaves]
+        self.answers, self.last_answers = [[] for _ in leaves], [[] for _ in leaves]
+        # requested frames checked ahead: frame -> piercing pairs; "partial" ones hold only the
+        # pairs with a triangle outside blame[i]
+        self.ahead = [{} for _ in leaves]
+        self.partial = [False] * n
+        self.blame = [np.zeros(plant.n_joints, dtype=bool) for _ in leaves]
 
-    # -- the requested frame
+    # -- bookkeeping
 
-    def requested(self, k: int, t_target: np.ndarray) -> np.ndarray | None:
-        """The culprit joints of requested frame ``k``, or ``None`` when it does not pierce.
+    def _leaf_faces(self, i):
+        return slice(int(self.foff[i]), int(self.foff[i + 1]))
 
-        Exactly :func:`wiltfit.collision.culprit_joints` of all its piercing pairs: only pairs
-        with a triangle carried by a joint outside the blame so far can add a culprit.
-        """
+    def _closure(self, pairs) -> np.ndarray:
+        """Joints of these pairs' triangles and all their ancestors (plant-wide mask)."""
         from .collision import _ancestors
 
-        V, t = self.V_frames[k], self.t_frames[k]
-        check, parent = self.check, self.leaf.parent
-        stop = min(k + _WINDOW, self.V_frames.shape[0])
-        if k in self.windows:
-            hits = self.windows.pop(k)
-        else:
-            known = self.suspects[check.pierce(V, self.suspects)] if self.suspects.shape[0] else None
-            if known is not None and known.shape[0]:
-                # only pairs with a triangle of a joint not yet blamed can add a culprit: those
-                # pairs of this frame and the next ones at once, while the blame holds
-                blamed = _ancestors(parent, self._tri_joint[known].ravel())
-                if k not in self.partial or (self.partial_blame & ~blamed).any():
-                    free = ~blamed[self._tri_joint].all(axis=1)
-                    found = check.pairs_many(self.V_frames[k:stop], self.t_frames[k:stop],
-                                             changed=free)
-                    self.partial = dict(zip(range(k, stop), found))
-                    self.partial_blame = blamed
-                hits = np.concatenate([known, self.partial.pop(k)])
-            else:  # nothing known: check this frame and the next ones at once
-                found = check.pairs_many(self.V_frames[k:stop], self.t_frames[k:stop])
-                self.windows.update(zip(range(k + 1, stop), found[1:]))
-                hits = found[0]
-        if hits.shape[0] == 0:
-            return None
-        self.suspect(hits)
-        return _ancestors(parent, self._tri_joint[hits].ravel()) & (t_target != self.t)
+        return _ancestors(self.parent, self.tri_joint[pairs].ravel())
 
-    def safe(self, t, V):
-        self.t, self.V, self.proven = t, V, True
-
-    # -- the search
-
-    def suspect(self, pairs):
-        """Remember piercing pairs, most recent first."""
+    def _remember(self, i, pairs):
         if pairs.shape[0]:
-            both = np.concatenate([pairs, self.suspects])
-            _, first = np.unique(both, axis=0, return_index=True)
-            self.suspects = both[np.sort(first)][: self._MAX_SUSPECTS]
+            both = np.concatenate([pairs, self.suspects[i]])
+            _, first = np.unique(both[:, 0] * self.foff[-1] + both[:, 1], return_index=True)
+            self.suspects[i] = both[np.sort(first)][: self._MAX_SUSPECTS]
 
-    def pierced(self, V, quick: bool = False) -> bool:
-        """Whether pose ``V`` pierces through a remembered pair (the recent ones tried first;
-        only a few when ``quick``)."""
-        lo = 0
-        for hi in (64,) if quick else (64, self.suspects.shape[0]):
-            if hi > lo and self.check.pierce(V, self.suspects[lo:hi]).any():
-                return True
-            lo = max(lo, hi)
-        return False
+    def _pierced(self, poses) -> list[np.ndarray]:
+        """For ``poses`` = [(leaf, V_leaf)], the remembered pairs that pierce in each (one test)."""
+        A, B, owner = [], [], []
+        for n, (i, v) in enumerate(poses):
+            s = self.suspects[i]
+            if s.shape[0]:
+                f = self.check.faces[s] - self.vsl[i].start  # leaf-local vertices
+                A.append(v[f[:, 0]])
+                B.append(v[f[:, 1]])
+                owner.append(np.full(s.shape[0], n))
+        out = [np.zeros((0, 2), dtype=np.int64) for _ in poses]
+        if not A:
+            return out
+        from .collision import _pierce
 
-    def guess(self, search) -> list:
-        """The poses ``search`` will probably ask for, up to one call's worth."""
+        hit = _pierce(np.concatenate(A), np.concatenate(B), self.check._margin(self.V[0]))
+        owner = np.concatenate(owner)
+        for n, (i, _) in enumerate(poses):
+            sel = hit[owner == n]
+            if sel.any():
+                out[n] = self.suspects[i][sel]
+        return out
+
+    # -- one frame
+
+    def frame(self, k: int) -> None:
+        from .collision import CutBack
+
+        T, jsl = self.T, self.jsl
+        searches = {}
+        for i, culprits in enumerate(self.requested(k)):
+            if culprits is None:  # the requested pose is safe
+                self.safe_t[i], self.safe_V[i] = self.t_used[k, jsl[i]], self.V[k, self.vsl[i]]
+                self.proven[i] = True
+            else:
+                searches[i] = CutBack(self.safe_t[i], T[k, jsl[i]], culprits[jsl[i]], _CUT_STEPS)
+        self.tried = {i: {} for i in searches}  # key -> (t, V) of the poses tried
+        while any(not s.done for s in searches.values()):
+            self.round(searches)
+        for i, s in searches.items():
+            if s.result is not None:  # tested safe
+                self.safe_t[i], self.safe_V[i] = self.tried[i][s.result]
+                self.proven[i] = True
+            self.t_out[k, jsl[i]] = self.safe_t[i]
+            self.V_out[k, self.vsl[i]] = self.safe_V[i]
+            self.cuts[k, i] = True
+            self.last_answers[i], self.answers[i] = self.answers[i], []
+
+    def requested(self, k: int) -> list:
+        """Per leaf, the culprit joints (plant-wide mask) of requested frame ``k``, or ``None``
+        when it does not pierce: exactly :func:`wiltfit.collision.culprit_joints`' of all its
+        piercing pairs."""
+        V, t = self.V[k], self.t_used[k]
+        n = len(self.plant.leaves)
+        known = self._pierced([(i, V[self.vsl[i]]) for i in range(n)])
+        hits, blamed = [None] * n, [None] * n
+        for i in range(n):
+            if k in self.ahead[i]:
+                if not self.partial[i]:
+                    hits[i] = self.ahead[i].pop(k)
+                    continue
+                blamed[i] = self._closure(known[i]) if known[i].shape[0] else None
+                if blamed[i] is not None and not (self.blame[i] & ~blamed[i]).any():
+                    hits[i] = np.concatenate([known[i], self.ahead[i].pop(k)])
+            elif known[i].shape[0]:
+                blamed[i] = self._closure(known[i])
+        need = [i for i in range(n) if hits[i] is None]
+        if need:
+            # check this frame and the next ones at once, for every leaf not checked that far
+            stop = min(k + _WINDOW, self.T.shape[0])
+            redo = [i for i in range(n) if i in need
+                    or any(f not in self.ahead[i] for f in range(k + 1, stop))]
+            active = np.zeros(self.check.faces.shape[0], dtype=bool)
+            bodies = None
+            for i in redo:
+                if blamed[i] is None and i not in need and self.partial[i]:
+                    blamed[i] = self._closure(known[i]) if known[i].shape[0] else None
+                face = self._leaf_faces(i)
+                if blamed[i] is not None:  # pairs that can add a culprit
+                    active[face] = ~blamed[i][self.tri_joint[face]].all(axis=1)
+                else:  # all pairs but those inside the leaf's largest rigid body
+                    if bodies is None:
+                        bodies = [self.check._outside_largest(self.check.bodies(tk))
+                                  for tk in self.t_used[k:stop]]
+                    for b in bodies:
+                        active[face] |= b[face]
+            found = self.check.pairs_many(self.V[k:stop], self.t_used[k:stop], changed=active)
+            for i in redo:
+                face = self._leaf_faces(i)
+                mine = [h[(h[:, 0] >= face.start) & (h[:, 0] < face.stop)] for h in found]
+                self.ahead[i] = dict(zip(range(k + 1, stop), mine[1:]))
+                self.partial[i] = blamed[i] is not None
+                if blamed[i] is not None:
+                    self.blame[i] = blamed[i]
+                    if hits[i] is None:
+                        hits[i] = np.concatenate([known[i], mine[0]])
+                elif hits[i] is None:
+                    hits[i] = mine[0]
+        out = []
+        for i in range(n):
+            if hits[i].shape[0] == 0:
+                out.append(None)
+                continue
+            self._remember(i, hits[i])
+            moving = np.zeros(self.plant.n_joints, dtype=bool)
+            moving[self.jsl[i]] = self.T[k, self.jsl[i]] != self.safe_t[i]
+            out.append(self._closure(hits[i]) & moving)
+        return out
+
+    def guess(self, i, search) -> list:
+        """The poses the search of leaf ``i`` will probably ask for, up to one call's worth."""
         copy, reqs = search.copy(), []
-        n = len(self.answers)
+        n, last = len(self.answers[i]), self.last_answers[i]
         while len(reqs) < _GUESS and (req := copy.request()) is not None:
             reqs.append(req)
             m = n + len(reqs) - 1
-            copy.tell(self.last_answers[m] if m < len(self.last_answers) else req[0][1] == 0.0)
+            copy.tell(last[m] if m < len(last) else req[0][1] == 0.0)
         return reqs
 
-    def test(self, t_request, t_used, V, key) -> bool:
-        """Whether pose ``V`` (of request ``t_request``) is free of self-intersection."""
-        self.tried[key] = (t_used, V)
-        check = self.check
-        safe = True
-        if self.pierced(V, quick=key[1] == 0.0):  # the move's start is usually safe
-            safe = False
-        else:
-            changed = None
-            if self.proven:
-                changed = check.changed(t_request, self.t)
-                same = check.faces[~changed]
-                if not np.array_equal(V[same], self.V[same]):
-                    changed = None  # not bit for bit the last safe pose after all: test it all
-            if changed is None or changed.any():
-                h = check.pairs(V, t=t_used, changed=changed)
-                if h.shape[0]:
-                    self.suspect(h)
-                    safe = False
-        self.answers.append(safe)
-        return safe
+    def round(self, searches) -> None:
+        """Deform the poses the searches will probably ask for, then answer as many as hold."""
+        leaves, deform = self.plant.leaves, self.deform
+        plan = [(i, req) for i, s in searches.items() if not s.done for req in self.guess(i, s)]
+        unknown = [i for i in searches if self.safe_V[i] is None]  # t = 0, not yet posed
+        leaf = np.array([i for i, _ in plan] + unknown)
+        t = np.stack([deform.leaf_t(i, req[1]) for i, req in plan]
+                     + [np.zeros(deform.poses.n_joints) for _ in unknown])
+        tu, Vr = deform.run(leaf, t)
+        for r, i in enumerate(unknown, start=len(plan)):
+            self.safe_V[i] = Vr[r, : leaves[i].n_vertices]
+            self.proven[i] = bool(self.check.rest_is_clean)
+        poses = [(i, Vr[r, : leaves[i].n_vertices]) for r, (i, _) in enumerate(plan)]
+        known = self._pierced(poses)
+        todo = {i: [r for r, (j, _) in enumerate(plan) if j == i] for i in searches}
+        while True:
+            full = {}
+            for i, rows in todo.items():
+                s = searches[i]
+                while rows and not s.done:
+                    r = rows[0]
+                    key, t_req = plan[r][1]
+                    if s.request()[0] != key:
+                        rows.clear()  # guessed wrong: asked again in the next round
+                        break
+                    self.tried[i][key] = (tu[r, : leaves[i].n_joints], poses[r][1])
+                    if known[r].shape[0]:
+                        self._remember(i, known[r])
+                        self.answers[i].append(False)
+                        s.tell(False)
+                        rows.pop(0)
+                        continue
+                    full[i] = r
+                    break
+            if not full:
+                return
+            for i, safe in self.test(full, plan, tu, poses).items():
+                self.answers[i].append(safe)
+                searches[i].tell(safe)
+                todo[i].pop(0)
 
-    def finish(self, search) -> tuple[np.ndarray, np.ndarray]:
-        """The pose the search ended on (now the last safe one)."""
-        if search.result is not None:  # tested safe
-            self.t, self.V = self.tried[search.result]
-            self.proven = True
-        self.last_answers, self.answers, self.tried = self.answers, [], {}
-        return self.t, self.V
+    def test(self, full, plan, tu, poses) -> dict:
+        """Whether each pose ``full[i]`` (a row of the plan) of leaf ``i`` is free of
+        self-intersection: one test for all, of the triangles that moved since the leaf's last
+        safe pose."""
+        check, leaves = self.check, self.plant.leaves
+        Vp = self.V_out[0].copy()
+        tp = np.zeros(self.plant.n_joints)
+        active = np.zeros(check.faces.shape[0], dtype=bool)
+        for i, r in full.items():
+            face, vs, js = self._leaf_faces(i), self.vsl[i], self.jsl[i]
+            Vp[vs], tp[js] = poses[r][1], tu[r, : leaves[i].n_joints]
+            changed = None
+            if self.proven[i]:
+                t_full = np.zeros(self.plant.n_joints)
+                t_ref = np.ones(self.plant.n_joints)
+                t_full[js], t_ref[js] = plan[r][1][1], self.safe_t[i]
+                changed = check.changed(t_full, t_ref)[face]
+                same = check.faces[face][~changed] - vs.start
+                if not np.array_equal(poses[r][1][same], self.safe_V[i][same]):
+                    changed = None  # not bit for bit the last safe pose after all: test it all
+            active[face] = True if changed is None else changed
+        out = {i: True for i in full}
+        if active.any():
+            hits = check.pairs(Vp, t=tp, changed=active)
+            for i in full:
+                face = self._leaf_faces(i)
+                h = hits[(hits[:, 0] >= face.start) & (hits[:, 0] < face.stop)]
+                if h.shape[0]:
+                    self._remember(i, h)
+                    out[i] = False
+        return out
 
 
 # ----------------------------------------------------------------------------- file output

@@ -87,6 +87,7 @@ def _grid_pairs(
     *,
     keep: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
     active: np.ndarray | None = None,
+    group: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs ``(i, j)``, ``i != j``, of overlapping closed boxes, each pair once.
 
@@ -94,7 +95,8 @@ def _grid_pairs(
     in the cell holding the low corner of the two boxes' overlap. The caller keeps boxes small
     against ``cell`` (a box spanning ``s`` cells per axis costs ``s³`` entries). ``keep(i, j)``
     filters the raw pairs of a cell before any geometry; with ``active`` only pairs with at least
-    one active box are returned (cells holding no active box are skipped at once).
+    one active box are returned (cells holding no active box are skipped at once); boxes of
+    different ``group`` never pair (each group has its own grid).
     """
     n = lo.shape[0]
     empty = np.zeros(0, dtype=np.int64)
@@ -114,6 +116,9 @@ def _grid_pairs(
     rest = local // sp[:, 0]
     cl = c_lo[box]
     key = ((cl[:, 0] + ix) * dims[1] + cl[:, 1] + rest % sp[:, 1]) * dims[2] + cl[:, 2] + rest // sp[:, 1]
+    cells = int(dims[0] * dims[1] * dims[2])
+    if group is not None:
+        key = key + group[box] * cells
     order = np.argsort(key)
     key, box = key[order], box[order]
     new = np.empty(key.size, dtype=bool)
@@ -143,16 +148,20 @@ def _grid_pairs(
         sel = keep(i, j) if sel is None else sel & keep(i, j)
     if sel is not None:
         i, j, first = i[sel], j[sel], first[sel]
-    # the cell of the overlap's low corner, axis by axis (reductions over an axis of 3 are slow)
-    home = np.ones(i.size, dtype=bool)
-    code = np.zeros(i.size, dtype=np.int64)
-    for d in range(3):
+    # keep a pair only in the cell of its overlap's low corner: floor is monotone, so that cell
+    # is, axis by axis, the larger of the two boxes' low cells
+    cx, cy, cz = c_lo[:, 0], c_lo[:, 1], c_lo[:, 2]
+    code = (np.maximum(cx[i], cx[j]) * dims[1] + np.maximum(cy[i], cy[j])) * dims[2] \
+        + np.maximum(cz[i], cz[j])
+    if group is not None:
+        code = code + group[i] * cells
+    home = code == key[first]
+    i, j = i[home], j[home]
+    overlap = np.ones(i.size, dtype=bool)
+    for d in range(3):  # axis by axis: reductions over an axis of 3 are slow
         lo_d, hi_d = lo[:, d], hi[:, d]
-        li, lj = lo_d[i], lo_d[j]
-        home &= (li <= hi_d[j]) & (lj <= hi_d[i])
-        code = code * dims[d] + np.floor((np.maximum(li, lj) - origin[d]) * inv).astype(np.int64)
-    home &= code == key[first]
-    return i[home], j[home]
+        overlap &= (lo_d[i] <= hi_d[j]) & (lo_d[j] <= hi_d[i])
+    return i[overlap], j[overlap]
 
 
 def _brute_pairs(lo, hi, idx, others_lo, others_hi) -> tuple[np.ndarray, np.ndarray]:
@@ -305,15 +314,18 @@ class MeshCheck:
         ``parent`` it lets the check skip pairs of triangles that move as one rigid body (see
         :meth:`bodies`) or that did not move since a pose known to be safe (:meth:`changed`).
     parent : (n,) int, optional
-        The skeleton tree (``parent[i] < i``).
+        The skeleton (``parent[i] < i``; -1 for a root: a forest, e.g. all leaves of a plant).
     rest : (V, 3) float, optional
         The rest mesh; rigid bodies are skipped only if it is given and free of
         self-intersection (checked here, :attr:`rest_is_clean`), since a rigid body keeps its
         rest shape.
+    part : (F,) int, optional
+        Triangles of different parts are never tested against each other (each leaf of a plant
+        is checked against itself only, as one mesh); one check then serves all parts at once.
     """
 
     def __init__(self, faces, *, n_vertices=None, joints=None, weights=None, parent=None,
-                 rest=None):
+                 rest=None, part=None):
         F = np.asarray(faces)
         if F.ndim != 2 or F.shape[1] != 3 or not np.issubdtype(F.dtype, np.integer):
             raise WiltfitError(f"faces must be an integer array of shape (F, 3); got {F.shape}")
@@ -321,12 +333,30 @@ class MeshCheck:
         nv = int(F.max()) + 1 if n_vertices is None else int(n_vertices)
         if F.size and (F.min() < 0 or F.max() >= nv):
             raise WiltfitError(f"faces index vertices outside [0, {nv})")
+        nf = F.shape[0]
+        part = np.zeros(nf, dtype=np.int64) if part is None else np.asarray(part, dtype=np.int64)
+        if part.shape != (nf,):
+            raise WiltfitError(f"part must have shape ({nf},); got {part.shape}")
         self.faces = F
         self.n_vertices = nv
-        nf = F.shape[0]
+        self.part = part
+        self._parts = bool(nf and part.min() != part.max())
         self._size = None if rest is None else max(float(np.ptp(np.asarray(rest, dtype=float), axis=0).max()), 1e-12)
-        self._dense = None
-        if nf <= _DENSE_LIMIT:  # the pairs sharing a vertex, as one table
+        # the pairs sharing a vertex, as one table per part (parts of consecutive triangles)
+        self._flat = None
+        bounds = np.flatnonzero(np.diff(part)) + 1
+        starts = np.concatenate([[0], bounds])
+        counts = np.diff(np.append(starts, nf))
+        ordered = np.unique(part[starts]).size == starts.size  # each part in one run
+        if ordered and (counts.max(initial=0) <= _DENSE_LIMIT):
+            n_part = int(part.max(initial=-1)) + 1
+            self._off = np.zeros(n_part, dtype=np.int64)
+            self._nfp = np.zeros(n_part, dtype=np.int64)
+            self._base = np.zeros(n_part, dtype=np.int64)
+            self._off[part[starts]] = starts
+            self._nfp[part[starts]] = counts
+            self._base[part[starts]] = np.cumsum(counts * counts) - counts * counts
+            flat = np.zeros(int((counts * counts).sum()), dtype=bool)
             order = np.argsort(F.ravel(), kind="stable")
             vert, face = F.ravel()[order], order // 3
             start = np.searchsorted(vert, np.arange(nv))
@@ -334,8 +364,10 @@ class MeshCheck:
             d = deg[vert]
             a = np.repeat(np.arange(vert.size), d)
             b = np.repeat(start[vert], d) + np.arange(a.size) - np.repeat(np.cumsum(d) - d, d)
-            self._dense = np.zeros((nf, nf), dtype=bool)
-            self._dense[face[a], face[b]] = True
+            fa, fb = face[a], face[b]
+            same = part[fa] == part[fb]
+            flat[self._index(fa[same], fb[same])] = True
+            self._flat = flat
         self._joints = None  # (V, k) joints of each vertex, -1 where its weight is 0
         self._parent = None
         self._rigid = False
@@ -357,18 +389,28 @@ class MeshCheck:
             self._parent = parent
             # a rigid body keeps its rest shape: skip such pairs only if the rest mesh is clean
             self._rigid = bool(self.rest_is_clean)
-            if self._rigid and self._dense is not None:
+            if self._rigid and self._flat is not None:
                 # triangles whose three vertices follow one joint with weight 1: rigid together
                 one = ((W != 0).sum(axis=1) == 1) & (W.max(axis=1) == 1.0)
                 vj = np.where(one, J[np.arange(nv), (W != 0).argmax(axis=1)], -1)[F]
                 pure = np.where((vj[:, 0] == vj[:, 1]) & (vj[:, 1] == vj[:, 2]), vj[:, 0], -1)
-                self._dense |= (pure[:, None] == pure[None, :]) & (pure[:, None] >= 0)
+                for p in np.unique(part):
+                    tri = np.flatnonzero(part == p)
+                    pp = pure[tri]
+                    ia, ib = np.nonzero((pp[:, None] == pp[None, :]) & (pp[:, None] >= 0))
+                    self._flat[self._index(tri[ia], tri[ib])] = True
 
     # -- what can be skipped
 
+    def _index(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        p = self.part[a]
+        off = self._off[p]
+        return self._base[p] + (a - off) * self._nfp[p] + (b - off)
+
     def _excluded(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        if self._dense is not None:
-            return self._dense[a, b]
+        """Pairs (of one part) that need no test: sharing a vertex, or rigid with one joint."""
+        if self._flat is not None:
+            return self._flat[self._index(a, b)]
         fa, fb = self.faces[a], self.faces[b]
         return np.any(fa[:, :, None] == fb[:, None, :], axis=(1, 2))
 
@@ -398,9 +440,8 @@ class MeshCheck:
         parent = self._parent
         zero = np.asarray(t) == 0
         g = np.arange(parent.shape[0])
-        for j in range(1, parent.shape[0]):  # parents come first
-            if zero[j]:
-                g[j] = g[parent[j]]
+        for j in np.flatnonzero(zero & (parent >= 0)):  # parents come first
+            g[j] = g[parent[j]]
         return self._per_triangle(g, unique=True)
 
     def changed(self, t: Float[np.ndarray, " n"], t_ref: Float[np.ndarray, " n"]) -> np.ndarray:
@@ -414,43 +455,47 @@ class MeshCheck:
         if self._joints is None:
             return np.ones(nf, dtype=bool)
         parent = self._parent
-        same = np.asarray(t) == np.asarray(t_ref)
-        same[0] = True  # the root never moves
-        for j in range(1, parent.shape[0]):
+        same = (np.asarray(t) == np.asarray(t_ref)) | (parent < 0)  # a root never moves
+        for j in np.flatnonzero(parent >= 0):
             same[j] &= same[parent[j]]
         return self._per_triangle(same.astype(np.int64), unique=False) != 1
 
     # -- the test
 
     def candidates(self, tri: np.ndarray, *, bodies: np.ndarray | None = None,
-                   active: np.ndarray | None = None) -> np.ndarray:
-        """Pairs (a < b) that may pierce in some of ``s`` poses: ``tri`` is ``(F, s, 3, 3)``.
+                   active: np.ndarray | None = None, index: np.ndarray | None = None) -> np.ndarray:
+        """Pairs (a < b) that may pierce in some of ``s`` poses: ``tri`` is ``(m, s, 3, 3)``.
 
-        A pair is a candidate if it shares no vertex, is not one rigid body in every pose
-        (``bodies (s, F)``), has at least one ``active`` triangle (default: all), and the boxes
-        of two of its pieces overlap in their union over the poses.
+        The rows of ``tri`` are triangles ``index`` (default: all ``F``, in order). A pair is a
+        candidate if it shares no vertex, is not one rigid body in every pose (``bodies (s,
+        F)``), has at least one ``active`` triangle (``(m,)``, default: all), and the boxes of
+        two of its pieces overlap in their union over the poses.
         """
-        nf = tri.shape[0]
-        lo = tri.min(axis=1) if tri.shape[1] > 1 else tri[:, 0]  # (F, 3 corners, 3)
-        hi = tri.max(axis=1) if tri.shape[1] > 1 else tri[:, 0]
-        lo = np.minimum(np.minimum(lo[:, 0], lo[:, 1]), lo[:, 2])
-        hi = np.maximum(np.maximum(hi[:, 0], hi[:, 1]), hi[:, 2])
-        idx = np.arange(nf)
+        nf = self.faces.shape[0]
+        # boxes (over the poses) and each triangle's largest side in one pose, with elementwise
+        # operations only: reductions over short axes are slow
+        lo = hi = size = None
+        for k in range(tri.shape[1]):
+            a, b, c = tri[:, k, 0], tri[:, k, 1], tri[:, k, 2]
+            lo_k = np.minimum(np.minimum(a, b), c)
+            hi_k = np.maximum(np.maximum(a, b), c)
+            ext = hi_k - lo_k
+            size_k = np.maximum(np.maximum(ext[:, 0], ext[:, 1]), ext[:, 2])
+            if lo is None:
+                lo, hi, size = lo_k, hi_k, size_k
+            else:
+                lo, hi, size = np.minimum(lo, lo_k), np.maximum(hi, hi_k), np.maximum(size, size_k)
+        idx = np.arange(nf) if index is None else np.asarray(index)
         if active is not None:  # only triangles reaching the region of the active ones can pair
             active = np.asarray(active, dtype=bool)
             a_lo, a_hi = lo[active].min(axis=0), hi[active].max(axis=0)
-            near = np.ones(nf, dtype=bool)
+            near = np.ones(idx.size, dtype=bool)
+            if self._parts:  # ... in a part with an active triangle
+                near = np.isin(self.part[idx], np.unique(self.part[idx[active]]))
             for d in range(3):
                 near &= (lo[:, d] <= a_hi[d]) & (hi[:, d] >= a_lo[d])
             idx = np.flatnonzero(near)
-            tri, lo, hi, active = tri[idx], lo[idx], hi[idx], active[idx]
-        # largest side of each triangle in one pose
-        side = np.maximum(np.maximum(tri[:, :, 0] - tri[:, :, 1], tri[:, :, 1] - tri[:, :, 2]),
-                          tri[:, :, 2] - tri[:, :, 0])
-        side = np.maximum(side, -np.minimum(np.minimum(tri[:, :, 0] - tri[:, :, 1],
-                                                       tri[:, :, 1] - tri[:, :, 2]),
-                                            tri[:, :, 2] - tri[:, :, 0]))
-        size = side.max(axis=(1, 2))
+            tri, lo, hi, size, active = tri[idx], lo[idx], hi[idx], size[idx], active[idx]
         extent = float((hi.max(axis=0) - lo.min(axis=0)).max())
         cell = max(_CELL * float(np.median(size)), extent / 2048.0, 1e-9)
         long_ = size > _PIECE * cell
@@ -467,25 +512,32 @@ class MeshCheck:
             owner = idx
             act = active
 
+        group = self.part[owner] if self._parts else None
+
         def keep(i, j):
             a, b = owner[i], owner[j]
             return (a != b) & ~self._excluded(a, b)
 
         # a box larger than a few cells moved a lot over the poses: paired by brute force
-        big = ((hi - lo) > _BIG * cell).any(axis=1)
+        ext = hi - lo
+        big = (ext[:, 0] > _BIG * cell) | (ext[:, 1] > _BIG * cell) | (ext[:, 2] > _BIG * cell)
         if big.any():
             small = np.flatnonzero(~big)
             i, j = _grid_pairs(lo[small], hi[small], cell,
                                keep=lambda x, y: keep(small[x], small[y]),
-                               active=None if act is None else act[small])
+                               active=None if act is None else act[small],
+                               group=None if group is None else group[small])
             i, j = small[i], small[j]
             x, y = _brute_pairs(lo, hi, np.flatnonzero(big), lo, hi)
-            sel = (x != y) & (~big[y] | (x < y)) & keep(x, y)
+            sel = (x != y) & (~big[y] | (x < y))
+            x, y, sel = x[sel], y[sel], self.part[owner[x[sel]]] == self.part[owner[y[sel]]]
+            x, y = x[sel], y[sel]
+            sel = keep(x, y)
             if act is not None:
                 sel &= act[x] | act[y]
             i, j = np.concatenate([i, x[sel]]), np.concatenate([j, y[sel]])
         else:
-            i, j = _grid_pairs(lo, hi, cell, keep=keep, active=act)
+            i, j = _grid_pairs(lo, hi, cell, keep=keep, active=act, group=group)
         a, b = owner[i], owner[j]
         a, b = np.minimum(a, b), np.maximum(a, b)
         if n_plain < idx.size or big.any():  # pieces of one triangle meet another several times
@@ -508,17 +560,7 @@ class MeshCheck:
         V = np.asarray(vertices, dtype=float)
         if V.shape != (self.n_vertices, 3):
             raise WiltfitError(f"vertices must have shape ({self.n_vertices}, 3); got {V.shape}")
-        tri = V[self.faces]
-        bodies = active = None
-        if t is not None and self._joints is not None and self._rigid:
-            bodies = self.bodies(t)[None]
-            active = _outside_largest(bodies[0])
-        if changed is not None:
-            active = np.asarray(changed, dtype=bool)
-        if active is not None and not active.any():
-            return np.zeros((0, 2), dtype=np.int64)
-        c = self.candidates(tri[:, None], bodies=bodies, active=active)
-        return c[_pierce(tri[c[:, 0]], tri[c[:, 1]], self._margin(V))]
+        return self.pairs_many(V[None], None if t is None else np.asarray(t)[None], changed)[0]
 
     def pairs_many(self, vertices: Float[np.ndarray, "s V 3"],
                    t: Float[np.ndarray, "s n"] | None = None,
@@ -531,22 +573,34 @@ class MeshCheck:
         Vs = np.asarray(vertices, dtype=float)
         if Vs.ndim != 3 or Vs.shape[1:] != (self.n_vertices, 3):
             raise WiltfitError(f"vertices must have shape (s, {self.n_vertices}, 3); got {Vs.shape}")
-        s = Vs.shape[0]
-        tri = Vs[:, self.faces]  # (s, F, 3, 3)
+        s, nf = Vs.shape[0], self.faces.shape[0]
+        empty = [np.zeros((0, 2), dtype=np.int64) for _ in range(s)]
         bodies = active = None
         if t is not None and self._joints is not None and self._rigid:
             bodies = np.stack([self.bodies(tk) for tk in np.asarray(t)])
-            active = np.any([_outside_largest(b) for b in bodies], axis=0)
+            active = np.any([self._outside_largest(b) for b in bodies], axis=0)
         if changed is not None:
             active = np.asarray(changed, dtype=bool)
         if active is not None and not active.any():
-            return [np.zeros((0, 2), dtype=np.int64) for _ in range(s)]
-        cand = self.candidates(np.moveaxis(tri, 0, 1), bodies=bodies, active=active)
+            return empty
+        sub = None  # the triangles of the parts with an active one
+        if active is not None and self._parts:
+            sub = np.flatnonzero(np.isin(self.part, np.unique(self.part[active])))
+        faces = self.faces if sub is None else self.faces[sub]
+        tri = Vs[:, faces]  # (s, m, 3, 3)
+        cand = self.candidates(np.moveaxis(tri, 0, 1), bodies=bodies,
+                               active=None if active is None else (active if sub is None else active[sub]),
+                               index=sub)
+        if sub is not None:  # rows of tri
+            row = np.full(nf, -1)
+            row[sub] = np.arange(sub.size)
+            a, b = row[cand[:, 0]], row[cand[:, 1]]
+        else:
+            a, b = cand[:, 0], cand[:, 1]
         out = []
-        a, b = cand[:, 0], cand[:, 1]
         for k in range(s):
-            c = cand
-            if s > 1:
+            sel = slice(None)
+            if s > 1:  # the pairs whose boxes overlap in this pose, not one rigid body in it
                 T = tri[k]
                 lo = np.minimum(np.minimum(T[:, 0], T[:, 1]), T[:, 2])
                 hi = np.maximum(np.maximum(T[:, 0], T[:, 1]), T[:, 2])
@@ -554,11 +608,23 @@ class MeshCheck:
                 for d in range(3):
                     lo_d, hi_d = lo[:, d], hi[:, d]
                     sel &= (lo_d[a] <= hi_d[b]) & (lo_d[b] <= hi_d[a])
-                c = c[sel]
                 if bodies is not None:
-                    ga, gb = bodies[k, c[:, 0]], bodies[k, c[:, 1]]
-                    c = c[~((ga == gb) & (ga >= 0))]
-            out.append(c[_pierce(tri[k, c[:, 0]], tri[k, c[:, 1]], self._margin(Vs[k]))])
+                    ga, gb = bodies[k, cand[:, 0]], bodies[k, cand[:, 1]]
+                    sel &= ~((ga == gb) & (ga >= 0))
+            ak, bk, ck = a[sel], b[sel], cand[sel]
+            out.append(ck[_pierce(tri[k, ak], tri[k, bk], self._margin(Vs[k]))])
+        return out
+
+    def _outside_largest(self, bodies: np.ndarray) -> np.ndarray:
+        """Triangles not in their part's largest rigid body (pairs inside it need no test)."""
+        out = np.ones(bodies.shape, dtype=bool)
+        rigid = bodies >= 0
+        if not rigid.any():
+            return out
+        for p in np.unique(self.part[rigid]) if self._parts else (None,):
+            mine = rigid if p is None else rigid & (self.part == p)
+            ids, counts = np.unique(bodies[mine], return_counts=True)
+            out[mine & (bodies == ids[counts.argmax()])] = False
         return out
 
     def pierce(self, vertices: Float[np.ndarray, "V 3"], pairs: Int[np.ndarray, "k 2"]) -> np.ndarray:
@@ -575,15 +641,6 @@ class MeshCheck:
         if self._size is None:
             self._size = max(float(np.ptp(V, axis=0).max()), 1e-12)
         return _SIDE_MARGIN * self._size
-
-
-def _outside_largest(bodies: np.ndarray) -> np.ndarray:
-    """Triangles not in the largest rigid body (pairs inside it need no test)."""
-    rigid = bodies[bodies >= 0]
-    if rigid.size == 0:
-        return np.ones(bodies.shape, dtype=bool)
-    ids, counts = np.unique(rigid, return_counts=True)
-    return bodies != ids[counts.argmax()]
 
 
 def self_intersections(

@@ -494,8 +494,9 @@ class MeshCheck:
                 near = np.isin(self.part[idx], np.unique(self.part[idx[active]]))
             for d in range(3):
                 near &= (lo[:, d] <= a_hi[d]) & (hi[:, d] >= a_lo[d])
-            idx = np.flatnonzero(near)
-            tri, lo, hi, size, active = tri[idx], lo[idx], hi[idx], size[idx], active[idx]
+            rows = np.flatnonzero(near)
+            idx = idx[rows]
+            tri, lo, hi, size, active = tri[rows], lo[rows], hi[rows], size[rows], active[rows]
         extent = float((hi.max(axis=0) - lo.min(axis=0)).max())
         cell = max(_CELL * float(np.median(size)), extent / 2048.0, 1e-9)
         long_ = size > _PIECE * cell

@@ -78,6 +78,70 @@ def test_min_included_angle_holds_at_every_frame_and_is_violated_without_it():
     assert held.min() < ANGLE + 2.0
 
 
+def _bone_rotation(v, t, d):
+    """Eq. (1)'s turn of bone v toward d at t (bones off vertical), as a matrix."""
+    u = v / np.linalg.norm(v)
+    c = float(np.clip(u @ d, -1.0, 1.0))
+    k = np.cross(u, d)
+    s = float(np.linalg.norm(k))
+    if s == 0.0:
+        return np.eye(3)
+    k /= s
+    theta = np.arctan2(t * s, (1.0 - t) + t * c)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
+
+
+def reference_constrained_t(t, *, droop=None, angle=None, d=np.array([0.0, 0.0, -1.0])):
+    """The hard constraints joint by joint, root to tip: a joint keeps its t when safe, else the
+    bisection of [0, t] (16 steps); written apart from wiltfit.constraints."""
+    rest, parent, vein = SK.rest, SK.parent, SK.vein
+    n = len(parent)
+    desc = [[j] for j in range(n)]
+    for j in range(n - 1, 0, -1):
+        desc[parent[j]].extend(desc[j])
+    P, R, out = np.zeros((n, 3)), np.repeat(np.eye(3)[None], n, axis=0), np.array(t, dtype=float)
+    cos_min = None if angle is None else np.cos(np.radians(angle))
+    for i in range(1, n):  # parents come first
+        p = parent[i]
+        v = R[p] @ (rest[i] - rest[p])
+
+        def safe(tc):
+            D = _bone_rotation(v, tc, d)
+            ok = True
+            if droop is not None:
+                reach = np.max((rest[desc[i]] - rest[i]) @ ((D @ R[p]).T @ d))
+                ok &= (P[p] + D @ v - P[0]) @ d + reach <= droop - 1e-9
+            g = parent[p]
+            if cos_min is not None and p > 0 and vein[i] == vein[p]:
+                a, b = P[g] - P[p], D @ v
+                ok &= a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) <= cos_min - 1e-9
+            return ok
+
+        ti = out[i]
+        if not safe(ti):
+            lo, hi = 0.0, ti
+            for _ in range(16):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if safe(mid) else (lo, mid)
+            ti = lo
+        out[i] = ti
+        D = _bone_rotation(v, ti, d)
+        P[i], R[i] = P[p] + D @ v, D @ R[p]
+    return out
+
+
+def test_hard_constraints_give_a_joint_by_joint_bisections_t(rng):
+    both = jax.jit(jax.vmap(lambda t: apply_constraints(
+        SK.rest, SK.parent, t, vein=SK.vein, max_droop_cm=DROOP, min_angle_deg=ANGLE)))
+    for frames, kw in ((droop_frames, dict(droop=DROOP)), (angle_frames, dict(angle=ANGLE)),
+                       (both, dict(droop=DROOP, angle=ANGLE))):
+        got = np.asarray(frames(T))
+        ref = np.stack([reference_constrained_t(t, **kw) for t in T])
+        np.testing.assert_allclose(got, ref, atol=1e-12)
+        assert np.any(ref < T - 1e-3)  # the limits were met and cut
+
+
 def test_hard_constraints_only_cut_t_back_and_leave_safe_requests_alone():
     tc = np.asarray(droop_frames(T))
     assert np.all(tc >= -1e-15) and np.all(tc <= T + 1e-15)

@@ -107,3 +107,27 @@ def test_leaf_instance_rejects_bad_arrays():
         LeafInstance(**kw, position=(0.0, 1.0))
     with pytest.raises(WiltfitError, match="leaves must be"):
         Plant(())
+
+
+def test_leaf_poses_of_any_leaves_match_each_leafs_own_deformer(rng):
+    # leaves of different sizes: the shared program pads joints and vertices
+    plant = Plant((strip_leaf(8.0, 2.0, n_joints=6, nx=8, ny=2, position=(0, 0, 4.0)),
+                   strip_leaf(5.0, 3.0, n_joints=4, nx=5, ny=3, position=(0, 0, 6.0),
+                              azimuth_deg=150.0, inclination_deg=25.0)))
+    poses = plant.leaf_poses(max_droop_cm=2.0, min_angle_deg=150.0)
+    assert plant.leaf_poses(max_droop_cm=2.0, min_angle_deg=150.0) is poses  # compiled once
+    leaf = np.array([0, 1, 1, 0, 1])
+    t = rng.uniform(0.0, 1.0, (leaf.size, poses.n_joints))
+    tu, V = (np.asarray(a) for a in poses(leaf, t))
+    for r, i in enumerate(leaf):
+        x = plant.leaves[i]
+        t_ref, v_ref = jax.jit(x.leaf_deformer(max_droop_cm=2.0, min_angle_deg=150.0))(t[r, : x.n_joints])
+        np.testing.assert_allclose(tu[r, : x.n_joints], t_ref, atol=1e-12)
+        np.testing.assert_allclose(V[r, : x.n_vertices], x.position + np.asarray(v_ref) @ x.rotation.T,
+                                   atol=1e-12)
+    # the plant's deformer is the same program over its leaves
+    T = np.concatenate([t[0, :6], t[1, :4]])
+    t_all, V_all = plant.deformer(max_droop_cm=2.0, min_angle_deg=150.0)(T)
+    np.testing.assert_allclose(np.asarray(t_all)[:6], tu[0, :6], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(V_all)[plant.vertex_slices[1]], V[1, :plant.leaves[1].n_vertices],
+                               atol=1e-12)

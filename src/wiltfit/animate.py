@@ -198,7 +198,7 @@ class _Avoidance:
     * a test skips the triangles that did not move since the leaf's last safe pose.
     """
 
-    _MAX_SUSPECTS = 1000
+    _MAX_SUSPECTS = 300
 
     def __init__(self, plant, T, t_used, V, deform):
         from .collision import MeshCheck

@@ -2,22 +2,22 @@
 
 Times, in one process on this machine:
 
-* wiltfit: ``Plant.deformer`` (hard droop and included-angle constraints, eq. (1) pose, skinning)
-  ``vmap``-ed over all 300 frames and jitted — first call (with compilation) and steady state;
-* the same job as a plain NumPy loop: frame by frame, joint by joint, the same bisection on t;
+* wiltfit: all leaves of all 300 frames posed with the hard droop and included-angle constraints
+  (eq. (1) pose, skinning) through the plant's one compiled leaf program — the first call (with
+  compilation) and steady state;
+* the same job in NumPy, vectorised the way wiltfit's traced code is: all frames at once, a depth
+  level of each leaf's tree at a time (its joints together), the same 16-step bisection on t for
+  the joints that need it; every index array built before the timer starts;
 
-and prints their ratio, next to the paper's figure (about 2 minutes for 300 frames on a 2.8 GHz
-Pentium D, rendering included — a different machine and a job that includes drawing, so only an
-order of magnitude). Goal: >= 50x the NumPy loop and well under a second.
+and prints their ratios, with and without wiltfit's compile time, next to the paper's figure
+(about 2 minutes for 300 frames on a 2.8 GHz Pentium D, rendering and self-intersection included
+— a different machine and a larger job; see bench_plant_avoid.py for the whole of it).
 
-Run: ``.venv/bin/python benchmarks/bench_plant_wilt.py [--numpy-frames N]`` (the NumPy loop is
-timed on N evenly spaced frames, default all 300, and scaled to 300).
+Run: ``.venv/bin/python benchmarks/bench_plant_wilt.py``
 """
 
 from __future__ import annotations
 
-import argparse
-import math
 import time
 
 import jax
@@ -25,6 +25,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
+from wiltfit.animate import _Poses  # noqa: E402
 from wiltfit.constraints import angle_triples  # noqa: E402
 from wiltfit.kinematics import depth_levels  # noqa: E402
 from wiltfit.plant import cucumber_plant  # noqa: E402
@@ -35,136 +36,136 @@ DROOP_CM = 5.0
 MIN_ANGLE_DEG = 120.0
 PAPER_S = 120.0
 STEPS = 16  # bisection steps, as in wiltfit.constraints
+MARGIN = 1e-9
 
 
-def rodrigues(axis, angle):
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+def rotations(v, t, d):
+    """Eq. (1)'s turn of bones ``v (..., 3)`` toward ``d`` at ``t (...)`` (bones off vertical)."""
+    u = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    c = np.clip(u @ d, -1.0, 1.0)
+    k = np.cross(u, d)
+    s = np.linalg.norm(k, axis=-1)
+    k = k / np.where(s > 0, s, 1.0)[..., None]
+    theta = np.arctan2(t * s, (1.0 - t) + t * c)
+    K = np.zeros(v.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
+    sin, cos = np.sin(theta)[..., None, None], np.cos(theta)[..., None, None]
+    return np.eye(3) + sin * K + (1.0 - cos) * (K @ K)
 
 
-def bone_rotation(v, t, d):
-    """Eq. (1)'s rotation for one bone (general case; no bone of this plant is near vertical)."""
-    u = v / np.linalg.norm(v)
-    c = float(np.clip(u @ d, -1, 1))
-    cr = np.cross(u, d)
-    s = float(np.linalg.norm(cr))
-    theta = math.atan2(t * s, (1 - t) + t * c)
-    return rodrigues(cr / s, theta) if s > 0 else np.eye(3)
+class NumpyLeaf:
+    """One leaf's constrained pose and skinning in NumPy, for all frames at once."""
 
+    def __init__(self, leaf):
+        rest, parent = leaf.rest, leaf.parent
+        n = len(parent)
+        grand = np.full(n, -1)
+        tri = angle_triples(parent, leaf.vein)
+        grand[tri[:, 2]] = tri[:, 0]
+        desc = [[j] for j in range(n)]
+        for j in range(n - 1, 0, -1):
+            desc[parent[j]].extend(desc[j])
+        self.levels = []
+        for idx in depth_levels(parent)[1:]:
+            S = max(len(desc[i]) for i in idx)
+            off = np.zeros((len(idx), S, 3))
+            mask = np.zeros((len(idx), S), dtype=bool)
+            for r, i in enumerate(idx):
+                off[r, : len(desc[i])] = rest[desc[i]] - rest[i]
+                mask[r, : len(desc[i])] = True
+            self.levels.append((idx, parent[idx], grand[idx], rest[idx] - rest[parent[idx]], off, mask))
+        self.rest, self.d = rest, leaf.down / np.linalg.norm(leaf.down)
+        self.J, self.W = leaf.joints, leaf.weights
+        self.offset = leaf.vertices[:, None, :] - rest[self.J]
+        self.R_leaf, self.p_leaf = leaf.rotation, leaf.position
+        self.cos_min = np.cos(np.radians(MIN_ANGLE_DEG))
 
-def numpy_leaf(leaf, t, d, cos_min):
-    """Constrained pose and skinning of one leaf for one frame, joint by joint."""
-    rest, parent = leaf.rest, leaf.parent
-    n = len(parent)
-    grand = np.full(n, -1)
-    tri = angle_triples(parent, leaf.vein)
-    grand[tri[:, 2]] = tri[:, 0]
-    desc = [[j] for j in range(n)]
-    for j in range(n - 1, 0, -1):
-        desc[parent[j]].extend(desc[j])
-    P = np.zeros((n, 3))
-    P[0] = rest[0]
-    R = np.zeros((n, 3, 3))
-    R[0] = np.eye(3)
-    t_out = t.copy()
-    for idx in depth_levels(parent)[1:]:
-        for i in idx:
-            p = parent[i]
-            v = R[p] @ (rest[i] - rest[p])
-            off = rest[desc[i]] - rest[i]
+    def __call__(self, T):
+        F, n = T.shape
+        d = self.d
+        P = np.zeros((F, n, 3))
+        P[:, 0] = self.rest[0]
+        R = np.broadcast_to(np.eye(3), (F, n, 3, 3)).copy()
+        t_out = T.copy()
+        base = self.rest[0] @ d
+        for idx, par, grand, bone, off, mask in self.levels:
+            Rp, Pp = R[:, par], P[:, par]
+            v = np.einsum("fkij,kj->fki", Rp, bone)
+            has = grand >= 0
+            a = P[:, np.maximum(grand, 0)] - Pp
+            a_n = np.linalg.norm(a, axis=-1)
 
             def safe(tc):
-                D = bone_rotation(v, tc, d)
-                b = D @ v
-                drop = (P[p] + b - P[0]) @ d + np.max(off @ ((D @ R[p]).T @ d))
-                ok = drop <= DROOP_CM - 1e-9
-                if grand[i] >= 0:
-                    a = P[grand[i]] - P[p]
-                    ok &= a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) <= cos_min - 1e-9
-                return ok
+                D = rotations(v, tc, d)
+                b = np.einsum("fkij,fkj->fki", D, v)
+                w = np.einsum("fkji,j->fki", D @ Rp, d)  # R_i^T down
+                reach = np.where(mask, np.einsum("ksj,fkj->fks", off, w), -np.inf).max(axis=-1)
+                ok = (Pp + b) @ d - base + reach <= DROOP_CM - MARGIN
+                cos = np.sum(a * b, axis=-1) / np.maximum(a_n * np.linalg.norm(b, axis=-1), 1e-300)
+                return ok & (~has | (cos <= self.cos_min - MARGIN))
 
-            ti = t[i]
-            if not safe(ti):
-                lo, hi = 0.0, ti
+            t_req = T[:, idx]
+            need = ~safe(t_req)
+            t_i = t_req
+            if need.any():
+                lo, hi = np.zeros_like(t_req), t_req.copy()
                 for _ in range(STEPS):
                     mid = 0.5 * (lo + hi)
-                    lo, hi = (mid, hi) if safe(mid) else (lo, mid)
-                ti = lo
-            t_out[i] = ti
-            D = bone_rotation(v, ti, d)
-            P[i] = P[p] + D @ v
-            R[i] = D @ R[p]
-    J, W = leaf.joints, leaf.weights
-    moved = P[J] + np.einsum("vkij,vkj->vki", R[J], leaf.vertices[:, None, :] - rest[J])
-    return t_out, np.einsum("vk,vki->vi", W, moved)
+                    s = safe(mid)
+                    lo, hi = np.where(s, mid, lo), np.where(s, hi, mid)
+                t_i = np.where(need, lo, t_req)
+            D = rotations(v, t_i, d)
+            P[:, idx] = Pp + np.einsum("fkij,fkj->fki", D, v)
+            R[:, idx] = D @ Rp
+            t_out[:, idx] = t_i
+        moved = P[:, self.J] + np.einsum("fvkij,vkj->fvki", R[:, self.J], self.offset)
+        V = np.einsum("vk,fvki->fvi", self.W, moved)
+        return t_out, self.p_leaf + V @ self.R_leaf.T
 
 
-def numpy_plant(plant, T):
-    cos_min = math.cos(math.radians(MIN_ANGLE_DEG))
+def numpy_plant(leaves, plant, T):
     out_t, out_v = [], []
-    for t in T:
-        ts, vs = [], []
-        for leaf, sl in zip(plant.leaves, plant.joint_slices):
-            tu, v = numpy_leaf(leaf, t[sl], leaf.down, cos_min)
-            ts.append(tu)
-            vs.append(leaf.position + v @ leaf.rotation.T)
-        out_t.append(np.concatenate(ts))
-        out_v.append(np.concatenate(vs))
-    return np.stack(out_t), np.stack(out_v)
+    for f, sl in zip(leaves, plant.joint_slices):
+        t, v = f(T[:, sl])
+        out_t.append(t)
+        out_v.append(v)
+    return np.concatenate(out_t, axis=1), np.concatenate(out_v, axis=1)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--numpy-frames", type=int, default=FRAMES)
-    args = ap.parse_args()
-
     plant = cucumber_plant()
     T = plant_schedule(plant.leaves, FRAMES, t_final=0.8)
     print(f"cucumber plant: {len(plant.leaves)} leaves, {plant.n_vertices} vertices, "
           f"{plant.n_faces} faces, {plant.n_joints} joints; {FRAMES} frames")
 
-    f = jax.jit(jax.vmap(plant.deformer(max_droop_cm=DROOP_CM, min_angle_deg=MIN_ANGLE_DEG)))
+    poses = _Poses(plant, plant.leaf_poses(max_droop_cm=DROOP_CM, min_angle_deg=MIN_ANGLE_DEG))
     t0 = time.perf_counter()
-    t_jax, V_jax = jax.block_until_ready(f(T))
+    t_jax, V_jax = poses.frames(T)
     first = time.perf_counter() - t0
-    runs = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(T))
-        runs.append(time.perf_counter() - t0)
-    steady = min(runs)
+    steady = min(_timed(lambda: poses.frames(T)) for _ in range(5))
 
-    k = max(1, min(args.numpy_frames, FRAMES))
-    pick = np.unique(np.round(np.linspace(0, FRAMES - 1, k)).astype(int))
-    t0 = time.perf_counter()
-    t_np, V_np = numpy_plant(plant, T[pick])
-    numpy_s = (time.perf_counter() - t0) * FRAMES / len(pick)
+    leaves = [NumpyLeaf(x) for x in plant.leaves]  # setup, outside the timer
+    t_np, V_np = numpy_plant(leaves, plant, T)
+    numpy_s = min(_timed(lambda: numpy_plant(leaves, plant, T)) for _ in range(3))
 
-    dv = float(np.abs(V_np - np.asarray(V_jax)[pick]).max())
-    dt = float(np.abs(t_np - np.asarray(t_jax)[pick]).max())
-    print(f"agreement with the NumPy loop: max |Δvertex| = {dv:.2e} cm, max |Δt| = {dt:.2e}")
-    print(f"wiltfit, jit+vmap, steady state : {steady * 1e3:9.1f} ms for {FRAMES} frames")
+    dv = float(np.abs(V_np - V_jax).max())
+    dt = float(np.abs(t_np - t_jax).max())
+    print(f"agreement with NumPy: max |Δvertex| = {dv:.2e} cm, max |Δt| = {dt:.2e}")
+    print(f"wiltfit, steady state           : {steady * 1e3:9.1f} ms for {FRAMES} frames")
     print(f"wiltfit, first call (compiling) : {first * 1e3:9.1f} ms")
-    print(f"plain NumPy loop               : {numpy_s * 1e3:9.1f} ms"
-          + ("" if len(pick) == FRAMES else f" (timed on {len(pick)} frames, scaled)"))
-    print(f"paper (2.8 GHz Pentium D, incl. rendering): {PAPER_S * 1e3:9.1f} ms")
-    print(f"ratio NumPy loop / wiltfit      : {numpy_s / steady:8.1f}x   (goal >= 50x)")
-    print(f"ratio paper / wiltfit           : {PAPER_S / steady:8.1f}x")
-    print(f"ratio paper / wiltfit incl. compile: {PAPER_S / (first):8.1f}x")
+    print(f"NumPy, vectorised over frames   : {numpy_s * 1e3:9.1f} ms")
+    print(f"paper (2.8 GHz Pentium D, incl. rendering and more): {PAPER_S * 1e3:9.1f} ms")
+    print(f"ratio NumPy / wiltfit           : {numpy_s / steady:8.1f}x without compile, "
+          f"{numpy_s / first:6.2f}x with")
+    print(f"ratio paper / wiltfit           : {PAPER_S / steady:8.1f}x without compile, "
+          f"{PAPER_S / first:6.1f}x with")
 
-    # Not part of the job above: what one self-intersection check of the whole plant costs.
-    from wiltfit.collision import self_intersections
 
-    V = np.asarray(V_jax)
-    sample = range(0, FRAMES, 30)
+def _timed(f) -> float:
     t0 = time.perf_counter()
-    hits = 0
-    for k in sample:
-        for leaf, sl in zip(plant.leaves, plant.vertex_slices):
-            hits += len(self_intersections(V[k, sl], leaf.faces))
-    check = (time.perf_counter() - t0) / len(sample)
-    print(f"self-intersection check (grid) : {check * 1e3:9.1f} ms per plant frame "
-          f"({hits} piercing pairs over {len(sample)} sampled frames, before avoidance)")
+    f()
+    return time.perf_counter() - t0
 
 
 if __name__ == "__main__":

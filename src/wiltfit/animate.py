@@ -528,8 +528,9 @@ def write_frames(directory: str | os.PathLike, result: Wilt, *, every: int = 1) 
 def _render(V: np.ndarray, F: np.ndarray, view: np.ndarray, box, size: int):
     """Flat-shaded orthographic render of one frame as a PIL image.
 
-    A z-buffer rasteriser, vectorised over triangles: every pixel whose centre lies within half
-    a pixel of a triangle (so that slivers leave no holes) takes the colour of the nearest one.
+    A z-buffer scanline rasteriser, vectorised over triangles: each triangle, grown by half a
+    pixel (so that slivers leave no holes), covers on each pixel row the span of pixel centres
+    inside its three edges; every pixel takes the colour of the nearest triangle covering it.
     """
     from PIL import Image
 
@@ -548,37 +549,42 @@ def _render(V: np.ndarray, F: np.ndarray, view: np.ndarray, box, size: int):
     area = (p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0])
     keep = np.abs(area) > 1e-9
     sign = np.where(area < 0, -1.0, 1.0)
-    # per triangle: its edges as e = A x + B y + C, the signed distance in pixels (positive
-    # inside), and its depth as a plane z = D x + E y + G
-    coef = np.empty((F.shape[0], 4, 3))
-    for k, (a, b) in enumerate(((p1, p2), (p2, p0), (p0, p1))):
+    # the edges as e = A x + B y + C, the signed distance in pixels (positive inside), and the
+    # depth as a plane z = D x + E y + G
+    edges = []
+    for a, b in ((p1, p2), (p2, p0), (p0, p1)):
         A, B = -sign * (b[:, 1] - a[:, 1]), sign * (b[:, 0] - a[:, 0])
         norm = np.maximum(np.hypot(A, B), 1e-12)
-        coef[:, k] = np.stack([A, B, -(A * a[:, 0] + B * a[:, 1])], axis=1) / norm[:, None]
+        edges.append((A / norm, B / norm, -(A * a[:, 0] + B * a[:, 1]) / norm))
     z0, z1, z2 = tri[:, 0, 2], tri[:, 1, 2], tri[:, 2, 2]
     inv = np.where(keep, 1.0 / np.where(keep, area, 1.0), 0.0)
     D = ((z1 - z0) * (p2[:, 1] - p0[:, 1]) - (z2 - z0) * (p1[:, 1] - p0[:, 1])) * inv
     E = ((z2 - z0) * (p1[:, 0] - p0[:, 0]) - (z1 - z0) * (p2[:, 0] - p0[:, 0])) * inv
-    coef[:, 3] = np.stack([D, E, z0 - D * p0[:, 0] - E * p0[:, 1]], axis=1)
-    coef = coef.astype(np.float32)
-    # the pixels of each triangle's box, grown by half a pixel; centres at +0.5
-    pmin = np.clip(np.floor(np.minimum(np.minimum(p0, p1), p2) - 0.5), 0, size - 1).astype(np.int32)
-    pmax = np.clip(np.floor(np.maximum(np.maximum(p0, p1), p2) + 0.5), 0, size - 1).astype(np.int32)
-    span = np.where(keep[:, None], pmax - pmin + 1, 0)
-    count = span[:, 0] * span[:, 1]
-    t = np.repeat(np.arange(F.shape[0], dtype=np.int32), count)
-    local = np.arange(t.size, dtype=np.int32) - np.repeat((np.cumsum(count) - count).astype(np.int32), count)
-    sx = span[t, 0]
-    x = pmin[t, 0] + local % sx
-    y = pmin[t, 1] + local // sx
-    qx, qy = x.astype(np.float32) + 0.5, y.astype(np.float32) + 0.5
-    ct = coef[t]  # (samples, 4, 3)
-    inside = np.ones(t.size, dtype=bool)
-    for k in range(3):
-        inside &= ct[:, k, 0] * qx + ct[:, k, 1] * qy + ct[:, k, 2] >= -0.5
-    ct, t, qx, qy = ct[inside], t[inside], qx[inside], qy[inside]
-    z = ct[:, 3, 0] * qx + ct[:, 3, 1] * qy + ct[:, 3, 2]
-    pix = (y[inside] * W + x[inside]).astype(np.int64)
+    G = z0 - D * p0[:, 0] - E * p0[:, 1]
+    # the rows of each triangle (its box grown by half a pixel), then each row's span
+    y_lo = np.clip(np.floor(np.minimum(np.minimum(p0[:, 1], p1[:, 1]), p2[:, 1]) - 0.5), 0, H - 1)
+    y_hi = np.clip(np.floor(np.maximum(np.maximum(p0[:, 1], p1[:, 1]), p2[:, 1]) + 0.5), 0, H - 1)
+    rows = np.where(keep, y_hi - y_lo + 1, 0).astype(np.int64)
+    t = np.repeat(np.arange(F.shape[0]), rows)
+    y = y_lo[t] + (np.arange(t.size) - np.repeat(np.cumsum(rows) - rows, rows))
+    qy = y + 0.5
+    # spans within the triangle's box grown by half a pixel (a thin wedge's grown edges meet far
+    # beyond its apex)
+    x_lo = np.clip(np.floor(np.minimum(np.minimum(p0[:, 0], p1[:, 0]), p2[:, 0]) - 0.5), 0, W - 1)[t]
+    x_hi = np.clip(np.floor(np.maximum(np.maximum(p0[:, 0], p1[:, 0]), p2[:, 0]) + 0.5), 0, W - 1)[t]
+    for A, B, C in edges:  # pixel centre x + 1/2 with A (x + 1/2) + B qy + C >= -1/2
+        a, rest = A[t], B[t] * qy + C[t] + 0.5
+        bound = -rest / np.where(a != 0, a, 1.0) - 0.5
+        x_lo = np.where(a > 0, np.maximum(x_lo, bound), x_lo)
+        x_hi = np.where(a < 0, np.minimum(x_hi, bound), x_hi)
+        x_hi = np.where((a == 0) & (rest < 0), -1.0, x_hi)
+    x0 = np.ceil(x_lo).astype(np.int64)
+    count = np.maximum(np.floor(x_hi).astype(np.int64) - x0 + 1, 0)
+    r = np.repeat(np.arange(t.size), count)
+    x = x0[r] + (np.arange(r.size) - np.repeat(np.cumsum(count) - count, count))
+    t, y = t[r], y[r].astype(np.int64)
+    z = D[t] * (x + 0.5) + E[t] * (y + 0.5) + G[t]
+    pix = y * W + x
     # nearest last within each pixel: one sort on (pixel, depth rank)
     rank = np.empty(z.size, dtype=np.int64)
     rank[np.argsort(z, kind="stable")] = np.arange(z.size)

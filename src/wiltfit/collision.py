@@ -59,8 +59,8 @@ _DENSE_LIMIT = 6000
 # into pieces first; a box still wider than _BIG cells (a triangle that moved far between the
 # poses checked together) is paired by brute force.
 _CELL = 2.0
-_PIECE = 2.0
-_BIG = 4.0
+_PIECE = 4.0
+_BIG = 6.0
 
 
 def _check_mesh(vertices, faces):

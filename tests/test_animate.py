@@ -93,6 +93,12 @@ def test_frame_meshes_keep_faces_and_uvs(result, tmp_path):
     np.testing.assert_allclose(mk.visual.uv[: len(result.plant.leaf_uv)], result.plant.leaf_uv)
 
 
+def test_frame_files_are_the_bytes_trimesh_writes_for_each_frame(result, tmp_path):
+    paths = write_frames(tmp_path / "frames", result)
+    for k, p in enumerate(paths):
+        assert p.read_bytes() == result.mesh(k).export(file_type="ply")
+
+
 def test_preview_is_an_animated_gif_that_changes(result, tmp_path):
     from PIL import Image
 

@@ -517,12 +517,60 @@ def write_frames(directory: str | os.PathLike, result: Wilt, *, every: int = 1) 
         raise WiltfitError(f"every must be an integer >= 1; got {every!r}")
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
+    frames = range(0, result.n_frames, every)
+    first = result.mesh(frames[0]).export(file_type="ply")
+    layout = _ply_layout(first)
+    stem = _stem_vertices(result)
     out = []
-    for k in range(0, result.n_frames, every):
+    for k in frames:
         p = directory / f"frame_{k:04d}.ply"
-        _atomic.write_bytes(p, result.mesh(k).export(file_type="ply"))
+        pos = np.concatenate([result.vertices[k], stem])
+        if layout is None or layout[1].shape[0] != pos.shape[0]:
+            data = result.mesh(k).export(file_type="ply")
+        else:  # trimesh's bytes of the first frame with this frame's positions: only they change
+            head, records, tail = layout
+            records["x"], records["y"], records["z"] = pos[:, 0], pos[:, 1], pos[:, 2]
+            data = head + records.tobytes() + tail
+        _atomic.write_bytes(p, data)
         out.append(p)
     return out
+
+
+def _stem_vertices(result) -> np.ndarray:
+    stem = result.plant.stem()
+    return np.zeros((0, 3)) if stem is None else np.asarray(stem.vertices)
+
+
+def _ply_layout(data: bytes):
+    """``(header, vertex records, rest)`` of a binary little-endian PLY whose vertex element
+    leads, or ``None`` when it is laid out otherwise."""
+    end = data.find(b"end_header\n")
+    if end < 0:
+        return None
+    head = data[: end + len(b"end_header\n")]
+    lines = head.decode("ascii", "replace").splitlines()
+    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4", "uint": "<u4",
+             "short": "<i2", "ushort": "<u2", "char": "i1"}
+    if "format binary_little_endian 1.0" not in lines:
+        return None
+    fields, n, seen = [], None, False
+    for line in lines:
+        word = line.split()
+        if word[:2] == ["element", "vertex"] and not seen:
+            n, seen = int(word[2]), True
+        elif word and word[0] == "element" and seen:
+            break
+        elif seen and word[:1] == ["property"]:
+            if len(word) != 3 or word[1] not in types:
+                return None
+            fields.append((word[2], types[word[1]]))
+    names = [f for f, _ in fields]
+    first_element = next((ln for ln in lines if ln.startswith("element")), "")
+    if n is None or not first_element.startswith("element vertex") or names[:3] != ["x", "y", "z"]:
+        return None
+    dtype = np.dtype(fields)
+    records = np.frombuffer(data, dtype=dtype, count=n, offset=len(head)).copy()
+    return head, records, data[len(head) + n * dtype.itemsize:]
 
 
 def _render(V: np.ndarray, F: np.ndarray, view: np.ndarray, box, size: int):

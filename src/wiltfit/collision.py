@@ -341,6 +341,13 @@ class MeshCheck:
         self.n_vertices = nv
         self.part = part
         self._parts = bool(nf and part.min() != part.max())
+        # the triangles of each part (index arrays; slices when a part is one run)
+        runs = np.flatnonzero(np.diff(part)) + 1
+        starts, stops = np.concatenate([[0], runs]), np.concatenate([runs, [nf]])
+        if np.unique(part[starts]).size == starts.size:
+            self._part_runs = [slice(int(a), int(b)) for a, b in zip(starts, stops)]
+        else:
+            self._part_runs = [np.flatnonzero(part == p) for p in np.unique(part)]
         self._size = None if rest is None else max(float(np.ptp(np.asarray(rest, dtype=float), axis=0).max()), 1e-12)
         # the pairs sharing a vertex, as one table per part (parts of consecutive triangles)
         self._flat = None
@@ -622,10 +629,12 @@ class MeshCheck:
         rigid = bodies >= 0
         if not rigid.any():
             return out
-        for p in np.unique(self.part[rigid]) if self._parts else (None,):
-            mine = rigid if p is None else rigid & (self.part == p)
-            ids, counts = np.unique(bodies[mine], return_counts=True)
-            out[mine & (bodies == ids[counts.argmax()])] = False
+        size = np.zeros(bodies.shape, dtype=np.int64)  # each triangle's body's triangle count
+        size[rigid] = np.bincount(bodies[rigid])[bodies[rigid]]
+        for seg in self._part_runs:
+            j = int(size[seg].argmax())
+            if size[seg][j] > 0:
+                out[seg] &= bodies[seg] != bodies[seg][j]
         return out
 
     def pierce(self, vertices: Float[np.ndarray, "V 3"], pairs: Int[np.ndarray, "k 2"]) -> np.ndarray:

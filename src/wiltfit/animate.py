@@ -1,9 +1,10 @@
 """Wilting animations (paper §7): frames of a plant or a leaf, a morph-target GLB, a preview.
 
 :func:`wilt` runs a schedule (``t`` per frame and joint, :mod:`wiltfit.schedule`) through a
-:class:`wiltfit.plant.Plant`: all frames at once through one ``vmap``-ed, jitted deformation
-with the hard constraints, then, frame by frame, self-intersection avoidance per leaf
-(:mod:`wiltfit.collision`). Its :class:`Wilt` result holds every frame's vertices.
+:class:`wiltfit.plant.Plant`: every leaf of every frame through the plant's one compiled leaf
+program with the hard constraints (:meth:`wiltfit.plant.Plant.leaf_poses`), then, frame by frame,
+self-intersection avoidance per leaf (:mod:`wiltfit.collision`; all leaves are checked together
+and the search's poses deformed together). Its :class:`Wilt` result holds every frame's vertices.
 
 Outputs:
 
@@ -13,7 +14,7 @@ Outputs:
   +Z-up centimetres into that (the vertex data stay cm, +Z up); the same GLB writer as
   :func:`wiltfit.export.save_mesh`'s (``wiltfit._gltf``);
 * :func:`write_frames` — one PLY per frame;
-* :func:`write_preview` — an animated GIF rendered with PIL (orthographic, flat shaded).
+* :func:`write_preview` — an animated GIF (orthographic, flat shaded, a vectorised z-buffer).
 
 Everything is written atomically (temporary file, then renamed into place).
 """

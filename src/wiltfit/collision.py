@@ -1,39 +1,40 @@
 """Self-intersection of a deformed leaf mesh, and cutting a move back to avoid it (paper §6.3).
 
 Detection. :func:`self_intersections` finds pairs of non-adjacent triangles (sharing no vertex)
-that pierce each other. :class:`MeshCheck` does the same for one mesh in many poses, with what
-can be prepared once done once:
+that pierce each other. :class:`MeshCheck` does the same for one mesh in many poses, with what can
+be prepared once done once:
 
 * candidate pairs come from a uniform grid over the triangles' bounding boxes, fully vectorised
   (each box hashed into every cell it touches, every pair reported once, in the cell holding the
-  low corner of the two boxes' overlap). Long slivers — the stretched triangles where two bands
-  of a nearest-joint binding meet — are cut into pieces along their longest edge first, so that
-  no box covers more than a few cells;
-* pairs that can never pierce are dropped before any geometry: pairs sharing a vertex, and —
-  when the binding is known — pairs moving as one rigid body: both triangles carried by joints
-  that turn together (the same joint, or a chain whose ``t`` is 0, since ``t = 0`` moves a joint
-  rigidly with its parent). A rigid body keeps its rest shape, which is checked once to be free
-  of self-intersection;
-* the exact test: a plane-side rejection (all three vertices of one triangle strictly on one side
-  of the other's plane), then two triangles intersect iff an edge of one crosses the other
-  (vectorised segment–triangle tests, Möller–Trumbore bounded to the segment, both directions);
+  low corner of the two boxes' overlap). The longest slivers — the stretched triangles where two
+  bands of a nearest-joint binding meet — are cut into pieces along their longest edge first, so
+  that no box covers many cells. Poses close to each other (consecutive frames) share one grid;
+* pairs that can never pierce are dropped before any geometry: pairs sharing a vertex; pairs of
+  different parts (the leaves of a plant are one mesh whose parts are checked each on its own);
+  and, when the binding is known, pairs moving as one rigid body — both triangles carried by
+  joints that turn together (one joint, or a chain whose ``t`` is 0, since ``t = 0`` moves a joint
+  rigidly with its parent; a rigid body keeps its rest shape, checked once to be clean) — and
+  pairs of triangles that did not move since a pose known to be safe;
+* the exact test: two triangles intersect iff an edge of one crosses the other (vectorised
+  segment–triangle tests, Möller–Trumbore bounded to the segment, both directions), after a
+  plane-side rejection of pairs clearly apart;
 * :meth:`MeshCheck.pierce` tests given pairs only: a pose near one known to pierce usually
   pierces through the same pairs, which proves it unsafe at almost no cost.
 
 Avoidance. :func:`avoid_self_intersection` takes a move from a safe per-joint ``t`` to a requested
-one and returns the largest safe fraction of it, found by bisection. The joints that caused the
+one and returns the largest safe fraction of it on a dyadic grid. The joints that caused the
 piercing (the joints carrying the vertices of the offending triangles, and their ancestors that
-moved) are cut back first, the others keep their move; only if that cannot help is the whole move
-scaled. The search itself is :class:`CutBack`, a small state machine that names the poses it
-needs one at a time, so that a caller can evaluate several at once (:func:`wiltfit.animate.wilt`
-batches them over leaves and guesses ahead from the previous frame).
+moved, :func:`culprit_joints`) are cut back first, the others keep their move; only if that cannot
+help is the whole move scaled. The search is :class:`CutBack`, which gives a bisection's answer
+with fewer poses, named one at a time, so that a caller can evaluate several at once
+(:func:`wiltfit.animate.wilt` batches them over leaves and guesses ahead from the last frame).
 
 NumPy only: this runs outside traced code.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Generator
+from collections.abc import Callable
 
 import numpy as np
 from jaxtyping import Float, Int
@@ -50,8 +51,8 @@ __all__ = [
 ]
 
 _EPS = 1e-12
-# Plane-side rejection margin, relative to the mesh's size: only pairs separated by more than
-# this are rejected before the exact edge test, so the rejection never changes its answer.
+# Plane-side rejection margin, relative to the mesh's size: far beyond rounding, so that it only
+# rejects pairs the exact edge test would find apart too.
 _SIDE_MARGIN = 1e-7
 # Above this many triangles the table of vertex-sharing pairs is not kept as a dense matrix.
 _DENSE_LIMIT = 6000
@@ -834,6 +835,10 @@ def avoid_self_intersection(
 ) -> tuple[np.ndarray, np.ndarray, bool]:
     """The largest safe part of the move from ``t_safe`` to ``t_target``.
 
+    If the requested pose pierces itself, the culprit joints' part of the move is cut back first,
+    then, if need be, the whole move (:class:`CutBack`); the result is checked free of
+    self-intersection (or is ``t_safe``'s own pose).
+
     Parameters
     ----------
     deform : callable
@@ -886,7 +891,7 @@ def avoid_self_intersection(
         tu, v = deform(t)
         v = np.asarray(v)
         tried[key] = (np.asarray(tu), v)
-        safe, found = is_safe(check, v, suspects)
+        safe, found = _is_safe(check, v, suspects)
         if found is not None:
             suspects = np.concatenate([suspects, found])
         search.tell(safe)
@@ -897,7 +902,7 @@ def avoid_self_intersection(
     return tu, v, True
 
 
-def is_safe(check: MeshCheck, vertices: np.ndarray, suspects: np.ndarray, t=None
+def _is_safe(check: MeshCheck, vertices: np.ndarray, suspects: np.ndarray, t=None
             ) -> tuple[bool, np.ndarray | None]:
     """Whether a pose is free of self-intersection, trying the ``suspects`` pairs first.
 

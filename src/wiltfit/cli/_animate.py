@@ -1,4 +1,8 @@
-"""``wiltfit animate``: a wilting leaf or cucumber plant as frames, one animated GLB and a GIF."""
+"""``wiltfit animate``: a wilting leaf or cucumber plant as frames, one animated GLB and a GIF.
+
+The deformation compiles once per machine: it is kept in the JAX compilation cache that
+``wiltfit fit`` uses too (``$WILTFIT_CACHE_DIR``, else ``~/.cache/wiltfit/jax``).
+"""
 
 from __future__ import annotations
 

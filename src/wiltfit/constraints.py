@@ -352,20 +352,26 @@ def _apply_plan(plan: dict, t, d, max_droop, cos_min):
         if max_droop is None and cos_min is None:
             t_i = t_req
         else:
-            # bisect only while some joint of the level needs it: most levels of most frames
-            # meet the constraints as requested (under vmap the loop runs while any pose needs it)
-            need = ~safe(t_req) & (idx < n)
-
+            # step 0 tests the requested t; bisection steps follow only while some joint of the
+            # level needs them (most levels of most frames meet the constraints as requested;
+            # under vmap the loop runs while any pose needs it). One test in the loop body, not
+            # two, keeps the program small (it compiles faster).
             def more(c):
-                return (c[0] < _BISECT_STEPS) & jnp.any(need)
+                i, _, _, need = c
+                return (i == 0) | ((i <= _BISECT_STEPS) & jnp.any(need))
 
             def body(c):
-                i, lo, hi = c
+                i, lo, hi, need = c
+                first = i == 0
                 mid = 0.5 * (lo + hi)
-                s = safe(mid)
-                return i + 1, jnp.where(s, mid, lo), jnp.where(s, hi, mid)
+                s = safe(jnp.where(first, t_req, mid))
+                need = jnp.where(first, ~s & (idx < n), need)
+                lo = jnp.where(first | ~s, lo, mid)
+                hi = jnp.where(first | s, hi, mid)
+                return i + 1, lo, hi, need
 
-            _, lo, _ = jax.lax.while_loop(more, body, (0, jnp.zeros_like(t_req), t_req))
+            start = (0, jnp.zeros_like(t_req), t_req, jnp.zeros(t_req.shape, dtype=bool))
+            _, lo, _, need = jax.lax.while_loop(more, body, start)
             t_i = jnp.where(need, lo, t_req)
         delta = bone_rotation(v, t_i, d, fwd)
         P = P.at[idx].set(Pp + jnp.einsum("kij,kj->ki", delta, v))

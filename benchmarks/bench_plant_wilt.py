@@ -31,27 +31,14 @@ from wiltfit.kinematics import depth_levels  # noqa: E402
 from wiltfit.plant import cucumber_plant  # noqa: E402
 from wiltfit.schedule import plant_schedule  # noqa: E402
 
+from bench_pose_deform import rotations  # noqa: E402  (eq. (1) in NumPy, shared)
+
 FRAMES = 300
 DROOP_CM = 5.0
 MIN_ANGLE_DEG = 120.0
 PAPER_S = 120.0
 STEPS = 16  # bisection steps, as in wiltfit.constraints
 MARGIN = 1e-9
-
-
-def rotations(v, t, d):
-    """Eq. (1)'s turn of bones ``v (..., 3)`` toward ``d`` at ``t (...)`` (bones off vertical)."""
-    u = v / np.linalg.norm(v, axis=-1, keepdims=True)
-    c = np.clip(u @ d, -1.0, 1.0)
-    k = np.cross(u, d)
-    s = np.linalg.norm(k, axis=-1)
-    k = k / np.where(s > 0, s, 1.0)[..., None]
-    theta = np.arctan2(t * s, (1.0 - t) + t * c)
-    K = np.zeros(v.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
-    sin, cos = np.sin(theta)[..., None, None], np.cos(theta)[..., None, None]
-    return np.eye(3) + sin * K + (1.0 - cos) * (K @ K)
 
 
 class NumpyLeaf:

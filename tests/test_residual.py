@@ -78,3 +78,60 @@ def test_bad_targets_raise_naming_the_problem():
         ViewTarget.from_mask(np.zeros((10, 10), bool), cam)
     with pytest.raises(WiltfitError, match="camera"):
         ViewTarget.from_mask(disc(), "side")
+
+
+def _grid_mesh(nx=7, ny=5, origin=(36.0, 28.0), step=(4.1, 4.3)):
+    """A small triangulated rectangle: vertices (px), faces, and the faces within one edge of
+    each vertex (as the fit's templates list them)."""
+    from wiltfit.fit._template import _faces_near_vertices
+
+    u, v = np.meshgrid(origin[0] + step[0] * np.arange(nx), origin[1] + step[1] * np.arange(ny))
+    verts = np.c_[u.ravel(), v.ravel()]
+    faces = []
+    for j in range(ny - 1):
+        for i in range(nx - 1):
+            a, b, c, d = j * nx + i, j * nx + i + 1, (j + 1) * nx + i, (j + 1) * nx + i + 1
+            faces += [(a, b, d), (a, d, c)]
+    faces = np.array(faces)
+    near = _faces_near_vertices(faces, np.c_[verts, np.zeros(len(verts))], len(verts), 0, False)
+    return verts, faces, near
+
+
+@pytest.mark.parametrize("near", [False, True], ids=["all faces", "faces near the nearest vertex"])
+def test_mesh_residual_jacobian_equals_finite_differences_forward_and_reverse(near):
+    """The coverage term's distances to triangles and the inside term's SDF lookups have
+    custom derivatives (a gradient per point): they must equal finite differences, in
+    forward and in reverse mode."""
+    m = disc()
+    tg = ViewTarget.from_mask(m, side_camera(10.0, (30, 40)))
+    verts, faces, vf = _grid_mesh()
+    rng = np.random.default_rng(5)
+    px = jnp.asarray(verts + rng.normal(0, 0.4, verts.shape))
+    kw = dict(faces=faces, vertex_faces=vf if near else None, sharpness=2.0, robust_px=30.0)
+    f = lambda p: silhouette_residual(p, tg, **kw)
+    J = np.asarray(jax.jacfwd(f)(px)).reshape(-1, px.size)
+    Jr = np.asarray(jax.jacrev(f)(px)).reshape(-1, px.size)
+    np.testing.assert_allclose(Jr, J, rtol=1e-10, atol=1e-12)
+    assert np.count_nonzero(J) > 0.1 * J.shape[0]  # it depends on the vertices at all
+    h = 1e-6
+    flat = np.asarray(px).ravel()
+    for c in rng.choice(px.size, 16, replace=False):
+        e = np.zeros_like(flat)
+        e[c] = h
+        fd = (np.asarray(f(jnp.asarray((flat + e).reshape(px.shape)))) - np.asarray(f(jnp.asarray((flat - e).reshape(px.shape))))) / (2 * h)
+        np.testing.assert_allclose(J[:, c], fd, rtol=1e-4, atol=1e-6)
+
+
+def test_the_nearest_vertex_faces_find_the_nearest_triangle():
+    """Measured against the faces near its nearest vertex only, each sample's distance is the
+    one against every face (a rectangle's mesh, samples inside, on and beyond it)."""
+    from wiltfit.residual import _near_faces, triangle_distance
+
+    verts, faces, vf = _grid_mesh()
+    rng = np.random.default_rng(2)
+    S = jnp.asarray(rng.uniform([20, 15], [80, 60], (300, 2)))
+    tri = jnp.asarray(verts)[faces]
+    d_all = np.min(np.asarray(triangle_distance(S[:, None, :], tri[None])), axis=1)
+    cand = _near_faces(S, jnp.asarray(verts), jnp.asarray(vf), 1)
+    d_near = np.min(np.asarray(triangle_distance(S[:, None, :], tri[cand])), axis=1)
+    np.testing.assert_allclose(d_near, d_all, atol=1e-9)

@@ -16,6 +16,8 @@ itself is pure JAX. Pixels are ``(u, v) = (column, row)``.
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -165,13 +167,42 @@ class ViewTarget(eqx.Module):
 def sample_sdf(target: ViewTarget, pixels: Float[Array, "k 2"]) -> Float[Array, " k"]:
     """The target's signed distance (px) at arbitrary pixels, bilinear; beyond the grid, the
     grid's edge value plus the distance to it. Differentiable in ``pixels``."""
-    G = target.sdf.shape[-1]
-    g = (pixels - target.origin) / target.cell  # (col, row) in grid cells
+    return _per_point_jvp(_sample_sdf, 3, target.sdf, target.origin, target.cell, pixels)
+
+
+def _sample_sdf(sdf, origin, cell, pixels):
+    G = sdf.shape[-1]
+    g = (pixels - origin) / cell  # (col, row) in grid cells
     gc = jnp.clip(g, 0.0, G - 1.0)
-    val = jax.scipy.ndimage.map_coordinates(target.sdf, [gc[:, 1], gc[:, 0]], order=1, mode="nearest")
+    val = jax.scipy.ndimage.map_coordinates(sdf, [gc[:, 1], gc[:, 0]], order=1, mode="nearest")
     beyond = g - gc
     extra = jnp.sqrt(jnp.sum(beyond * beyond, axis=-1) + 1e-12) - 1e-6
-    return val + target.cell * extra
+    return val + cell * extra
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _per_point_jvp(f, n_shared: int, *args):
+    """``f(*args)`` for a per-point function: ``args`` are ``n_shared`` shared arrays, then
+    arrays of points ``(k, ...)`` whose ``k``-th rows give the ``k``-th output alone.
+
+    It is differentiated in the last argument only, by its per-point gradient: computed once
+    and dotted with each tangent. Under ``jacfwd`` that is one small contraction per parameter
+    instead of ``f`` pushed forward per parameter. The other arguments are data (their
+    tangents are ignored: the residual never differentiates in them)."""
+    return f(*args)
+
+
+@_per_point_jvp.defjvp
+def _per_point_jvp_rule(f, n_shared, primals, tangents):
+    shared, rows = primals[:n_shared], primals[n_shared:]
+    dx = tangents[-1]
+
+    def one(*row):
+        return f(*shared, *(r[None] for r in row))[0]
+
+    val, grad = jax.vmap(jax.value_and_grad(one, argnums=len(rows) - 1))(*rows)
+    axes = tuple(range(1, dx.ndim))
+    return val, jnp.sum(grad * dx, axis=axes)
 
 
 def _cauchy(r, c):
@@ -186,6 +217,14 @@ def triangle_distance(samples, tri):
 
     ``samples`` (..., 2) and ``tri`` (..., 3, 2) broadcast against each other. Pure JAX.
     """
+    d2, inside = _triangle_distance2(samples, tri)
+    d = jnp.sqrt(d2 + 1e-12)
+    return jnp.where(inside, -d, d)
+
+
+def _triangle_distance2(samples, tri):
+    """``(squared distance to the triangle's boundary, inside)`` of points and triangles: the
+    ranking of :func:`triangle_distance` without its square roots."""
     a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
     area = (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
     sgn = jnp.where(area >= 0, 1.0, -1.0)
@@ -196,22 +235,31 @@ def triangle_distance(samples, tri):
         ee = jnp.sum(e * e, axis=-1)
         s = jnp.clip(jnp.sum(w * e, axis=-1) / jnp.maximum(ee, 1e-12), 0.0, 1.0)
         r = w - s[..., None] * e
-        dist = jnp.sqrt(jnp.sum(r * r, axis=-1) + 1e-12)
         side = sgn * (e[..., 0] * w[..., 1] - e[..., 1] * w[..., 0])  # > 0 on the inner side
-        return dist, side
+        return jnp.sum(r * r, axis=-1), side
 
     d1, s1 = seg(a, b)
     d2, s2 = seg(b, c)
     d3, s3 = seg(c, a)
-    d = jnp.minimum(jnp.minimum(d1, d2), d3)
     inside = (s1 > 0) & (s2 > 0) & (s3 > 0) & (jnp.abs(area) > 1e-9)
-    return jnp.where(inside, -d, d)
+    return jnp.minimum(jnp.minimum(d1, d2), d3), inside
+
+
+def _argmin_rows(x):
+    """``argmin(x, axis=1)`` (first of ties) by two ``min`` reductions: several times faster
+    than XLA's arg-reduction on CPU."""
+    m = jnp.min(x, axis=1, keepdims=True)
+    idx = jnp.arange(x.shape[1], dtype=jnp.int32)[None, :]
+    return jnp.min(jnp.where(x <= m, idx, x.shape[1]), axis=1)
 
 
 def _near_faces(samples, vertices, vertex_faces, k: int):
-    """``(K, k m)`` candidate faces of each sample: those around its ``k`` nearest vertices."""
+    """``(K, k m)`` candidate faces of each sample: those listed for its ``k`` nearest vertices."""
     s32, v32 = samples.astype(jnp.float32), vertices.astype(jnp.float32)  # a search: single precision
-    d2 = jnp.sum((s32[:, None, :] - v32[None, :, :]) ** 2, axis=-1)  # (K, V)
+    # |v|^2 - 2 s.v ranks the vertices by distance like |s - v|^2, as one matrix product
+    d2 = jnp.sum(v32 * v32, axis=1)[None, :] - 2.0 * s32 @ v32.T  # (K, V)
+    if k == 1:
+        return vertex_faces[_argmin_rows(d2)]
     _, near = jax.lax.top_k(-d2, k)  # (K, k)
     return vertex_faces[near].reshape(samples.shape[0], -1)
 
@@ -230,7 +278,7 @@ def silhouette_residual(
     face_valid=None,
     point_weights=None,
     vertex_faces=None,
-    n_near_vertices: int = 4,
+    n_near_vertices: int = 1,
 ) -> Float[Array, " r"]:
     """Residual vector (px) between a projected mesh (or point set) and one silhouette.
 
@@ -273,10 +321,12 @@ def silhouette_residual(
         Weights of the inside-term points (vertices, then centroids), summing to 1; default
         ``1/n`` each. Zero for placeholders.
     vertex_faces : (V, m) int, optional
-        The faces around each vertex (padded with an invalid face). When given, each silhouette
-        sample is measured against the faces around its ``n_near_vertices`` nearest vertices
-        only, instead of against every face: the same nearest face in practice, at a fraction
-        of the cost.
+        Faces near each vertex (padded with an invalid face), e.g. those within one edge of it
+        (around it and around its neighbours). When given, each silhouette sample is measured
+        against the faces listed for its ``n_near_vertices`` nearest vertices only, instead of
+        against every face: the same nearest face in practice, at a fraction of the cost.
+    n_near_vertices : int
+        How many nearest vertices' faces each sample is measured against (default 1).
     """
     pts = pixels if points is None else pixels[jnp.asarray(points)]
     if centroids is not None:
@@ -297,11 +347,12 @@ def silhouette_residual(
             # the faces around each sample's few nearest vertices: a triangle that covers a
             # sample, or is nearest to it, has a vertex among them (one edge length away)
             cand = _near_faces(S, jax.lax.stop_gradient(pixels), jnp.asarray(vertex_faces), n_near_vertices)
-        dist = triangle_distance(S[:, None, :].astype(jnp.float32), tri_ng[cand].astype(jnp.float32))  # (K, c)
+        d2, inside = _triangle_distance2(S[:, None, :].astype(jnp.float32), tri_ng[cand].astype(jnp.float32))
+        rank = jnp.where(inside, -d2, d2)  # (K, c): signed squared distance
         if face_valid is not None:
-            dist = jnp.where(jnp.asarray(face_valid)[cand], dist, jnp.inf)
-        k = jnp.take_along_axis(cand, jnp.argmin(dist, axis=1)[:, None], axis=1)[:, 0]
-        d = triangle_distance(S, tri[k])
+            rank = jnp.where(jnp.asarray(face_valid)[cand], rank, jnp.inf)
+        k = jnp.take_along_axis(cand, _argmin_rows(rank)[:, None], axis=1)[:, 0]
+        d = _per_point_jvp(triangle_distance, 0, S, tri[k])
     else:
         p_ng = jax.lax.stop_gradient(pts)
         d2 = jnp.sum((S[:, None, :] - p_ng[None, :, :]) ** 2, axis=-1)

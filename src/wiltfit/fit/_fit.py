@@ -46,7 +46,7 @@ SCORE_CHUNK = 64
 #: Weight of the inclination prior (px per rad) when every view is a top view.
 TOP_INCLINE = 10.0
 #: Silhouette samples of stage 0's scoring (fewer than the solver's: it only ranks starts).
-SCORE_SAMPLES = dict(n_boundary=64, n_interior=32)
+SCORE_SAMPLES = dict(n_boundary=32, n_interior=16)
 
 
 @dataclass(frozen=True, eq=False)
@@ -223,12 +223,12 @@ def _rivals(sol, lay, Ys, loss, best, args, n_views) -> str:
 def _score(sol, Y: np.ndarray, args) -> np.ndarray:
     """Stage-1 cost of every candidate, ``SCORE_CHUNK`` at a time."""
     out = []
+    batched = stack([args] * SCORE_CHUNK)
     for i in range(0, len(Y), SCORE_CHUNK):
         chunk = Y[i : i + SCORE_CHUNK]
         pad = SCORE_CHUNK - len(chunk)
         if pad:
             chunk = np.concatenate([chunk, np.repeat(chunk[:1], pad, axis=0)])
-        batched = stack([args] * SCORE_CHUNK)
         out.append(np.asarray(sol.loss(jnp.asarray(chunk), batched))[: SCORE_CHUNK - pad])
     return np.concatenate(out)
 

@@ -51,6 +51,34 @@ def bucket_sizes(n_joints: int, n_vertices: int, n_faces: int, n_coef: int) -> d
     )
 
 
+def _faces_near_vertices(
+    faces: np.ndarray, vertices: np.ndarray, V: int, fill: int, pad: bool, cap: int = 32
+) -> np.ndarray:
+    """``(V, m)`` faces within one edge of each vertex: the faces around it first, then those
+    around its neighbours, nearest first (a sample's nearest triangle, found from its nearest
+    vertex), filled with face ``fill``. ``m`` is padded to a bucket of at most ``cap``: a
+    vertex with more (a hub) keeps the nearest ``cap``."""
+    n_vertices = vertices.shape[0]
+    around = [[] for _ in range(n_vertices)]
+    for fi, f in enumerate(faces):
+        for vi in f:
+            around[vi].append(fi)
+    cen = vertices[faces].mean(axis=1)[:, :2] if len(faces) else np.zeros((0, 2))
+    near = []
+    for v in range(n_vertices):
+        own = around[v]
+        nbrs = {int(u) for fi in own for u in faces[fi]} - {v}
+        rest = sorted({fi for u in nbrs for fi in around[u]} - set(own))
+        rest.sort(key=lambda fi: float(np.sum((cen[fi] - vertices[v, :2]) ** 2)))
+        near.append(own + rest)
+    M = max(max((len(x) for x in near), default=1), 1)
+    M = min(_ceil_bucket(M, (16, 24, cap), cap), cap) if pad else M
+    out = np.full((V, M), fill, dtype=np.int64)
+    for v, fs in enumerate(near):
+        out[v, : min(len(fs), M)] = fs[:M]
+    return out
+
+
 class TemplateArrays(eqx.Module):
     """A template's arrays for the traced residual, padded to a size bucket.
 
@@ -84,7 +112,8 @@ class TemplateArrays(eqx.Module):
         For stage 4: the joint whose ``z`` each joint takes (the branching joint for side-vein
         joints, itself otherwise).
     vertex_faces : (V, m) int
-        The faces around each vertex, padded with a placeholder face.
+        The faces within one edge of each vertex (around it and its neighbours), padded with a
+        placeholder face: the candidates for a silhouette sample's nearest triangle.
     length : () float
         The template's base-to-tip length, cm.
     """
@@ -218,16 +247,10 @@ class Layout:
         jvalid[1:n] = True
         cvalid = np.zeros(C, dtype=bool)
         cvalid[:n_coef] = True
-        # faces around each vertex, padded with the (invalid) placeholder face F - 1
-        n_around = np.bincount(faces.ravel(), minlength=verts.shape[0])
-        M = max(int(n_around.max()), 1)
-        M = _ceil_bucket(M, (16, 32), 16) if pad else M
-        vf = np.full((V, M), F - 1 if F > faces.shape[0] else 0, dtype=np.int64)
-        fill = np.zeros(verts.shape[0], dtype=np.int64)
-        for fi, f in enumerate(faces):
-            for vi in f:
-                vf[vi, fill[vi]] = fi
-                fill[vi] += 1
+        # faces near each vertex (around it and around its neighbours), padded with the
+        # (invalid) placeholder face F - 1: a silhouette sample's nearest triangle is among
+        # those of its nearest vertex
+        vf = _faces_near_vertices(faces, verts, V, F - 1 if F > faces.shape[0] else 0, pad)
         restart = np.arange(J)
         for v in veins[1:]:
             restart[v[1:]] = v[0]

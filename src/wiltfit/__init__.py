@@ -28,6 +28,7 @@ _EXPORTS = {
     "model": ('LeafModel',),
     "outline": ('Outline',),
     "plant": ('LeafInstance', 'Plant', 'cucumber_plant', 'strip_leaf'),
+    "report": ('write_report',),
     "scan": ('ScanTemplate', 'template_from_scan'),
     "schedule": ('plant_schedule', 'wilting_schedule'),
     "segmentation": ('segment_components', 'segment_leaf'),
@@ -70,6 +71,7 @@ if TYPE_CHECKING:  # static analysers and IDEs see plain imports
     from .model import LeafModel as LeafModel
     from .outline import Outline as Outline
     from .plant import LeafInstance as LeafInstance, Plant as Plant, cucumber_plant as cucumber_plant, strip_leaf as strip_leaf
+    from .report import write_report as write_report
     from .scan import ScanTemplate as ScanTemplate, template_from_scan as template_from_scan
     from .schedule import plant_schedule as plant_schedule, wilting_schedule as wilting_schedule
     from .segmentation import segment_components as segment_components, segment_leaf as segment_leaf

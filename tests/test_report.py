@@ -219,6 +219,36 @@ def test_report_copes_with_missing_columns_overlays_fit_json_and_nan_cells(tmp_p
     assert any("B_t0" in r.message for r in caplog.records)
 
 
+def test_odd_ids_and_messages_get_distinct_thumbnails_and_working_links(tmp_path):
+    import urllib.parse
+
+    from matplotlib.figure import Figure
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    ids = ["leaf #1", "Leaf_1", "leaf_1", "blad ø 100%"]
+    for k, rid in enumerate(ids):
+        (folder / rid).mkdir()
+        fig = Figure(figsize=(6, 2))
+        fig.add_subplot().plot([0, 1], [k, 0])
+        fig.savefig(folder / rid / "overlay.png")
+    evil = "</script><script>document.title='x'</script> & <b>"
+    with open(folder / "traits.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["id", "status", "message"])
+        w.writerows([[rid, "fitted", ""] for rid in ids] + [["../up", "error", evil]])
+    out = wiltfit.write_report(folder)
+    assert "</script><script>document.title" not in out.read_text(encoding="utf-8")
+    rows = page_data(out)["rows"]
+    assert [r["id"] for r in rows] == ids + ["../up"] and rows[-1]["message"] == evil
+    thumbs = [r["thumb"] for r in rows[:4]]
+    assert len({t.lower() for t in thumbs}) == 4
+    for r in rows[:4]:
+        for ref in (r["thumb"], r["overlay"]):
+            assert (folder / urllib.parse.unquote(ref)).is_file(), ref
+    assert rows[-1]["overlay"] is None
+
+
 def test_series_figure_caps_the_leaves_drawn(tmp_path, monkeypatch):
     import wiltfit.report as report
 

@@ -101,7 +101,7 @@ def _number(text: str, column: str, line: int) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def read_traits(path: str | os.PathLike) -> tuple[list[str], list[_Row]]:
+def _read_traits(path: str | os.PathLike) -> tuple[list[str], list[_Row]]:
     """The header and rows of a batch's ``traits.csv``.
 
     Raises
@@ -378,7 +378,7 @@ def _series(rows: list[_Row], path: Path) -> str | None:
             if pts:
                 ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="." if not many else None,
                         lw=0.8 if many else 1.4, alpha=0.45 if many else 1.0,
-                        color="0.45" if many else None, label=leaf)
+                        color="0.45" if many else None, label="_nolegend_" if many else leaf)
         if many:
             med: dict = {}
             for leaf in leaves:
@@ -497,7 +497,7 @@ def write_report(folder: str | os.PathLike, *, thumbnail_width: int = 320) -> Pa
     ------
     WiltfitError
         If ``folder`` is not a folder, holds no ``traits.csv``, or its traits.csv is malformed
-        (see :func:`read_traits`), or ``thumbnail_width`` is not a positive integer.
+        (see :func:`_read_traits`), or ``thumbnail_width`` is not a positive integer.
     """
     if isinstance(thumbnail_width, bool) or not isinstance(thumbnail_width, int):
         raise WiltfitError(f"thumbnail_width must be an integer number of pixels; got {thumbnail_width!r}")
@@ -509,7 +509,7 @@ def write_report(folder: str | os.PathLike, *, thumbnail_width: int = 320) -> Pa
     traits = folder / "traits.csv"
     if not traits.is_file():
         raise WiltfitError(f"{folder} holds no traits.csv; is it a wiltfit batch folder?")
-    header, rows = read_traits(traits)
+    header, rows = _read_traits(traits)
 
     for r in rows:
         if r.status == "error":  # an error row has no outputs (a folder there is left from before)

@@ -41,10 +41,10 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..report import STATUSES, write_report, read_traits
+    from ..report import STATUSES, write_report, _read_traits
 
     out = write_report(args.folder, thumbnail_width=args.thumbnail_width)
-    _, rows = read_traits(out.parent / "traits.csv")
+    _, rows = _read_traits(out.parent / "traits.csv")
     counts = ", ".join(f"{sum(r.status == s for r in rows)} {s.replace('_', ' ')}" for s in STATUSES)
     log.info("%s: %d rows (%s)", out, len(rows), counts)
     return 0

@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Bool
@@ -30,7 +31,7 @@ from jaxtyping import Bool
 from .._errors import WiltfitError
 from ..camera import OrthographicCamera, PinholeCamera, side_camera, top_camera
 from ..residual import ViewTarget
-from ._objective import OUTCOMES, STAGES, get_solver, make_args, stack
+from ._objective import OUTCOMES, STAGES, get_solver, make_args
 from ._result import FitResult, fit_quality, iou, render_mask
 from ._starts import candidates, centreline, pick_diverse
 from ._template import N_POSE, OFFSET_PX, Layout
@@ -162,7 +163,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     # stage 1 on every track; stages 2-4 go on from the best
     stage2 = STAGES["joints"].replace(ref=case.temporal_weight if case.warm is not None else 0.0)
     stage3 = STAGES["refine"].replace(ref=stage2.ref)
-    Ys, codes, n, loss = _solve(sol1, Y0, a1)
+    Ys, codes, n, loss, _ = _solve(sol1, Y0, a1)
     steps += int(n.sum())
     froms = [int(np.argmin(np.where(np.isfinite(loss), loss, np.inf)))]
     rivals = _rivals(sol1, lay, Ys, loss, froms[0], a1, len(views))
@@ -170,20 +171,20 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     a3 = args_for(stage3)
     for i in froms:
         y = Ys[i : i + 1]
-        y, code, n2, l2 = _solve(sol, y, args_for(stage2))
-        y, code, n3, l3 = _solve(sol, y, a3)
+        y, code, n2, l2, _ = _solve(sol, y, args_for(stage2))
+        y, code, n3, l3, rj = _solve(sol, y, a3)
         steps += int(n2.sum() + n3.sum())
-        cand = (float(l3[0]), y[0], int(code[0]))
+        cand = (float(l3[0]), y[0], int(code[0]), (rj[0][0], rj[1][0]))
         # stage 4: the side veins restarted; the lower cost wins
         if len(lay.veins) > 1:
-            y4, code4, n4, l4 = _solve(sol, _restart_veins(lay, y[0])[None], a3)
+            y4, code4, n4, l4, rj4 = _solve(sol, _restart_veins(lay, y[0])[None], a3)
             steps += int(n4.sum())
             if np.isfinite(l4[0]) and not (np.isfinite(cand[0]) and cand[0] <= l4[0]):
-                cand = (float(l4[0]), y4[0], int(code4[0]))
+                cand = (float(l4[0]), y4[0], int(code4[0]), (rj4[0][0], rj4[1][0]))
         finals.append(cand)
     finals.sort(key=lambda c: c[0] if np.isfinite(c[0]) else np.inf)
-    _, y_best, code_best = finals[0]
-    res = _finish(sol, lay, template, views, targets, y_best, code_best, steps, a3)
+    _, y_best, code_best, (r_best, J_best) = finals[0]
+    res = _finish(sol, lay, template, views, targets, y_best, code_best, steps, a3, r_best, J_best)
     if rivals and res.converged:
         res.converged = False
         res.message = "; ".join(m for m in (res.message, rivals) if m)
@@ -223,21 +224,19 @@ def _rivals(sol, lay, Ys, loss, best, args, n_views) -> str:
 def _score(sol, Y: np.ndarray, args) -> np.ndarray:
     """Stage-1 cost of every candidate, ``SCORE_CHUNK`` at a time."""
     out = []
-    batched = stack([args] * SCORE_CHUNK)
     for i in range(0, len(Y), SCORE_CHUNK):
         chunk = Y[i : i + SCORE_CHUNK]
         pad = SCORE_CHUNK - len(chunk)
         if pad:
             chunk = np.concatenate([chunk, np.repeat(chunk[:1], pad, axis=0)])
-        out.append(np.asarray(sol.loss(jnp.asarray(chunk), batched))[: SCORE_CHUNK - pad])
+        out.append(np.asarray(sol.loss(jnp.asarray(chunk), args))[: SCORE_CHUNK - pad])
     return np.concatenate(out)
 
 
 def _solve(sol, Y0: np.ndarray, args):
     """One stage on every track (a stage out of steps hands on where it got to)."""
-    batched = stack([args] * len(Y0))
-    y, code, n, loss = (np.asarray(x) for x in sol.solve(jnp.asarray(Y0), batched))
-    return y, code, n.astype(int), loss
+    y, code, n, loss, r, J = (np.asarray(x) for x in sol.solve(jnp.asarray(Y0), args))
+    return y, code, n.astype(int), loss, (r, J)
 
 
 def _restart_veins(lay: Layout, y) -> np.ndarray:
@@ -267,7 +266,14 @@ def _layout(template, n_views: int) -> Layout:
     return lay
 
 
-def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args) -> FitResult:
+@jax.jit
+def _project(camera, points):
+    return camera.project(points)
+
+
+def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args, r, J) -> FitResult:
+    """The :class:`FitResult` of parameters ``y`` (code, steps: the solver's outcome; ``r`` and
+    ``J``: the residual and its Jacobian at ``y``, from the solve)."""
     y = np.asarray(y, dtype=float)
     messages = []
     finite = bool(np.all(np.isfinite(y)))
@@ -275,24 +281,25 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args) ->
         messages.append("the solver produced non-finite parameters")
         y = np.where(np.isfinite(y), y, 0.0)
     nv = len(views)
-    world_v, off, t, world_j = (np.asarray(x) for x in sol.world(jnp.asarray(y), args.tpl, nv))
+    world_pad, off, t, world_j = sol.world(jnp.asarray(y), args.tpl, nv)
+    off = np.asarray(off)
     nV, nJ = len(template.mesh.vertices), template.n_joints
-    world_v, t, world_j = world_v[:nV], t[:nJ], world_j[:nJ]
+    world_v, t, world_j = np.asarray(world_pad)[:nV], np.asarray(t)[:nJ], np.asarray(world_j)[:nJ]
     p = y[:N_POSE]
     scale = float(np.exp(p[3]))
     faces = np.asarray(template.mesh.faces)
     masks, ious, pixels, bases, quality = [], [], [], [], []
     for k, v in enumerate(views):
-        px = np.asarray(v.camera.project(jnp.asarray(world_v))) + off[k]
+        # projected at the bucket's size (one compiled projection), then cut to the template's
+        px = np.asarray(_project(v.camera, world_pad))[:nV] + off[k]
         pixels.append(px)
         m = render_mask(px, faces, v.mask.shape)
         masks.append(m)
         ious.append(iou(m, v.mask))
         s_px = float(v.camera.px_per_cm) if isinstance(v.camera, OrthographicCamera) else 50.0
         quality.append(fit_quality(m, v.mask, length_px=scale * float(template.length_cm) * s_px))
-        bases.append((np.asarray(v.camera.project(jnp.zeros((1, 3))))[0] + off[k]).tolist())
-    r = np.asarray(sol.residual(jnp.asarray(y), args))
-    t_se, pose_se = _standard_errors(sol, lay, y, args, r, nJ, scale)
+        bases.append((np.asarray(_project(v.camera, jnp.zeros((1, 3))))[0] + off[k]).tolist())
+    t_se, pose_se = _standard_errors(lay, y, r, J, nJ, scale)
     poseinfo = dict(
         azimuth_deg=math.degrees(p[0]), inclination_deg=math.degrees(p[1]), roll_deg=math.degrees(p[2]),
         scale=scale, base_px=bases,
@@ -332,10 +339,9 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args) ->
     )
 
 
-def _standard_errors(sol, lay: Layout, y, args, r, n_joints: int, scale: float):
+def _standard_errors(lay: Layout, y, r, J, n_joints: int, scale: float):
     """Gauss-Newton standard errors from the Jacobian at the solution; NaN for what the
     residual does not determine (a column of zeros, or a singular normal matrix)."""
-    J = np.asarray(sol.jacobian(jnp.asarray(y), args))
     m_res, n_par = J.shape
     dof = max(m_res - n_par, 1)
     s2 = float(r @ r) / dof

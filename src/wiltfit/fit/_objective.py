@@ -191,7 +191,7 @@ OUTCOMES = ("successful", "max steps reached", "non-finite values", "singular li
 class Solver:
     """Compiled programs for one solver setting, shared by every template, photo and stage.
 
-    ``solve(y0 (B, p), args (batched))`` runs the least-squares solve on a batch of starts, the
+    ``solve(y0 (B, p), args)`` -> ``(y, code, steps, cost, residual, jacobian)`` runs the least-squares solve on a batch of starts, the
     parameters scaled inside by the Jacobian's column norms at the start (so that the damping
     treats every parameter alike); ``loss(y (B, p), args)`` is the cost of many candidates.
     """
@@ -218,10 +218,15 @@ class Solver:
                  sol.result == optx.RESULTS.nonfinite, sol.result == optx.RESULTS.singular],
                 [0, 1, 2, 3], 4,
             )
-            return sol.value / col, code, sol.stats["num_steps"], jnp.sum(r * r)
+            y = sol.value / col
+            # the residual and its Jacobian at the solution, in unscaled parameters (for the
+            # standard errors): part of this program, not two more to compile
+            J_y = jax.jacfwd(lambda yy: residual(yy * col, a))(y)
+            return y, code, sol.stats["num_steps"], jnp.sum(r * r), r, J_y
 
-        self.solve = jax.jit(jax.vmap(solve))
-        self.loss = jax.jit(jax.vmap(_loss))
+        # a batch of starts of one leaf: the starts are batched, the args shared
+        self.solve = jax.jit(jax.vmap(solve, in_axes=(0, None)))
+        self.loss = jax.jit(jax.vmap(_loss, in_axes=(0, None)))
         self.residual = jax.jit(lambda y, a: residual(y * a.colscale, a))
         self.jacobian = jax.jit(jax.jacfwd(lambda y, a: residual(y * a.colscale, a)))
         self.world = jax.jit(world_vertices, static_argnums=2)
@@ -249,8 +254,3 @@ def make_args(tpl, targets, stage: Stage, *, y_ref, base_known, robust_px) -> Fi
         base_known=jnp.asarray(np.repeat(np.asarray(base_known, dtype=float), 2)),
         robust_px=jnp.asarray(np.asarray(robust_px, dtype=float)),
     )
-
-
-def stack(items):
-    """Stack pytrees (args of several fits) along a new leading axis."""
-    return jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *items)

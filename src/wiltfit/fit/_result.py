@@ -36,15 +36,28 @@ def render_mask(pixels: Float[np.ndarray, "V 2"], faces, shape: tuple[int, int],
 
     H, W = shape
     S = int(supersample)
-    img = np.zeros((H * S, W * S), dtype=np.uint8)
-    q = (np.asarray(pixels, dtype=float) + 0.5) * S - 0.5
-    if not np.all(np.isfinite(q)):
-        return np.zeros(shape, dtype=bool)
-    q = np.round(np.clip(q, -4 * W * S, 4 * W * S + 4 * H * S) * 16).astype(np.int32)
-    for f in np.asarray(faces):
+    out = np.zeros(shape, dtype=bool)
+    p = np.asarray(pixels, dtype=float)
+    if not np.all(np.isfinite(p)):
+        return out
+    faces = np.asarray(faces)
+    used = p[np.unique(faces)] if faces.size else p[:0]
+    if used.size == 0:
+        return out
+    # only the window the triangles cover (a leaf is a small part of its photo)
+    u0, v0 = np.maximum(np.floor(used.min(axis=0)).astype(int) - 1, 0)
+    u1, v1 = np.minimum(np.ceil(used.max(axis=0)).astype(int) + 2, (W, H))
+    if u1 <= u0 or v1 <= v0:
+        return out
+    h, w = v1 - v0, u1 - u0
+    img = np.zeros((h * S, w * S), dtype=np.uint8)
+    q = (p - (u0, v0) + 0.5) * S - 0.5
+    q = np.round(np.clip(q, -4 * (w + h) * S, 4 * (w + h) * S) * 16).astype(np.int32)
+    for f in faces:
         cv2.fillConvexPoly(img, q[f], 1, lineType=cv2.LINE_8, shift=4)
-    cov = cv2.resize(img.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
-    return cov >= 0.5
+    cov = cv2.resize(img.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    out[v0:v1, u0:u1] = cov >= 0.5
+    return out
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:

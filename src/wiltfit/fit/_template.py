@@ -28,8 +28,9 @@ OFFSET_PX = 10.0  # px per unit of the base-offset parameters
 #: Points of the inside term: up to this many vertices and as many face centroids.
 N_INSIDE = 200
 
-# Few, coarse buckets: each is one compile (tens of seconds), each fit costs the bucket's size.
-_JOINT_BUCKETS = (32, 64, 128, 256, 512)
+# Few, coarse buckets: each is one compile (tens of seconds), each fit costs the bucket's size
+# (the skeleton's most: the pose is a chain; the mesh's little: its search is one product).
+_JOINT_BUCKETS = (32, 80, 160, 320, 640)
 _MESH_BUCKETS = (512, 1024, 2048, 4096, 8192)
 _COEF_BUCKETS = (16, 32, 64)
 
@@ -45,8 +46,8 @@ def bucket_sizes(n_joints: int, n_vertices: int, n_faces: int, n_coef: int) -> d
     """The padded sizes a template of these sizes compiles at."""
     return dict(
         joints=_ceil_bucket(n_joints, _JOINT_BUCKETS, 128),
-        vertices=int(256 * np.ceil(n_vertices / 256)),
-        faces=int(256 * np.ceil(n_faces / 256)),
+        vertices=_ceil_bucket(n_vertices, _MESH_BUCKETS, 4096),
+        faces=_ceil_bucket(n_faces, tuple(2 * b for b in _MESH_BUCKETS), 8192),
         coef=_ceil_bucket(n_coef, _COEF_BUCKETS, 64),
     )
 

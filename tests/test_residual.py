@@ -93,11 +93,11 @@ def _grid_mesh(nx=7, ny=5, origin=(36.0, 28.0), step=(4.1, 4.3)):
             a, b, c, d = j * nx + i, j * nx + i + 1, (j + 1) * nx + i, (j + 1) * nx + i + 1
             faces += [(a, b, d), (a, d, c)]
     faces = np.array(faces)
-    near = _faces_near_vertices(faces, np.c_[verts, np.zeros(len(verts))], len(verts), 0, False)
+    near = _faces_near_vertices(faces, len(verts), len(verts), 0, False)
     return verts, faces, near
 
 
-@pytest.mark.parametrize("near", [False, True], ids=["all faces", "faces near the nearest vertex"])
+@pytest.mark.parametrize("near", [False, True], ids=["all faces", "faces around the nearest vertices"])
 def test_mesh_residual_jacobian_equals_finite_differences_forward_and_reverse(near):
     """The coverage term's distances to triangles and the inside term's SDF lookups have
     custom derivatives (a gradient per point): they must equal finite differences, in
@@ -122,9 +122,10 @@ def test_mesh_residual_jacobian_equals_finite_differences_forward_and_reverse(ne
         np.testing.assert_allclose(J[:, c], fd, rtol=1e-4, atol=1e-6)
 
 
-def test_the_nearest_vertex_faces_find_the_nearest_triangle():
-    """Measured against the faces near its nearest vertex only, each sample's distance is the
-    one against every face (a rectangle's mesh, samples inside, on and beyond it)."""
+def test_the_nearest_vertices_faces_find_the_nearest_triangle():
+    """Measured against the faces around its four nearest vertices only, each sample's
+    distance is the one against every face (a rectangle's mesh, samples inside, on and beyond
+    it)."""
     from wiltfit.residual import _near_faces, triangle_distance
 
     verts, faces, vf = _grid_mesh()
@@ -132,6 +133,6 @@ def test_the_nearest_vertex_faces_find_the_nearest_triangle():
     S = jnp.asarray(rng.uniform([20, 15], [80, 60], (300, 2)))
     tri = jnp.asarray(verts)[faces]
     d_all = np.min(np.asarray(triangle_distance(S[:, None, :], tri[None])), axis=1)
-    cand = _near_faces(S, jnp.asarray(verts), jnp.asarray(vf), 1)
+    cand = _near_faces(S, jnp.asarray(verts), jnp.asarray(vf), 4)
     d_near = np.min(np.asarray(triangle_distance(S[:, None, :], tri[cand])), axis=1)
     np.testing.assert_allclose(d_near, d_all, atol=1e-9)

@@ -260,7 +260,7 @@ def _near_faces(samples, vertices, vertex_faces, k: int):
     d2 = jnp.sum(v32 * v32, axis=1)[None, :] - 2.0 * s32 @ v32.T  # (K, V)
     if k == 1:
         return vertex_faces[_argmin_rows(d2)]
-    _, near = jax.lax.top_k(-d2, k)  # (K, k)
+    _, near = jax.lax.top_k(-d2, k)  # (K, k); on the product's ranks: cheaper than on differences
     return vertex_faces[near].reshape(samples.shape[0], -1)
 
 
@@ -278,7 +278,7 @@ def silhouette_residual(
     face_valid=None,
     point_weights=None,
     vertex_faces=None,
-    n_near_vertices: int = 1,
+    n_near_vertices: int = 4,
 ) -> Float[Array, " r"]:
     """Residual vector (px) between a projected mesh (or point set) and one silhouette.
 
@@ -321,12 +321,12 @@ def silhouette_residual(
         Weights of the inside-term points (vertices, then centroids), summing to 1; default
         ``1/n`` each. Zero for placeholders.
     vertex_faces : (V, m) int, optional
-        Faces near each vertex (padded with an invalid face), e.g. those within one edge of it
-        (around it and around its neighbours). When given, each silhouette sample is measured
-        against the faces listed for its ``n_near_vertices`` nearest vertices only, instead of
-        against every face: the same nearest face in practice, at a fraction of the cost.
+        The faces around each vertex (padded with an invalid face). When given, each silhouette
+        sample is measured against the faces around its ``n_near_vertices`` nearest vertices
+        only, instead of against every face: the same nearest face in practice, at a fraction
+        of the cost.
     n_near_vertices : int
-        How many nearest vertices' faces each sample is measured against (default 1).
+        How many nearest vertices' faces each sample is measured against.
     """
     pts = pixels if points is None else pixels[jnp.asarray(points)]
     if centroids is not None:

@@ -47,7 +47,7 @@ SCORE_CHUNK = 64
 #: Weight of the inclination prior (px per rad) when every view is a top view.
 TOP_INCLINE = 10.0
 #: Silhouette samples of stage 0's scoring (fewer than the solver's: it only ranks starts).
-SCORE_SAMPLES = dict(n_boundary=32, n_interior=16)
+SCORE_SAMPLES = dict(n_boundary=64, n_interior=32)
 
 
 @dataclass(frozen=True, eq=False)

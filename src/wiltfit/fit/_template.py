@@ -52,31 +52,18 @@ def bucket_sizes(n_joints: int, n_vertices: int, n_faces: int, n_coef: int) -> d
     )
 
 
-def _faces_near_vertices(
-    faces: np.ndarray, vertices: np.ndarray, V: int, fill: int, pad: bool, cap: int = 32
-) -> np.ndarray:
-    """``(V, m)`` faces within one edge of each vertex: the faces around it first, then those
-    around its neighbours, nearest first (a sample's nearest triangle, found from its nearest
-    vertex), filled with face ``fill``. ``m`` is padded to a bucket of at most ``cap``: a
-    vertex with more (a hub) keeps the nearest ``cap``."""
-    n_vertices = vertices.shape[0]
+def _faces_near_vertices(faces: np.ndarray, n_vertices: int, V: int, fill: int, pad: bool) -> np.ndarray:
+    """``(V, m)`` faces around each vertex, filled with face ``fill``; ``m`` padded to a bucket
+    (16 or 32) so that templates share one compiled residual."""
     around = [[] for _ in range(n_vertices)]
     for fi, f in enumerate(faces):
         for vi in f:
             around[vi].append(fi)
-    cen = vertices[faces].mean(axis=1)[:, :2] if len(faces) else np.zeros((0, 2))
-    near = []
-    for v in range(n_vertices):
-        own = around[v]
-        nbrs = {int(u) for fi in own for u in faces[fi]} - {v}
-        rest = sorted({fi for u in nbrs for fi in around[u]} - set(own))
-        rest.sort(key=lambda fi: float(np.sum((cen[fi] - vertices[v, :2]) ** 2)))
-        near.append(own + rest)
-    M = max(max((len(x) for x in near), default=1), 1)
-    M = min(_ceil_bucket(M, (16, 24, cap), cap), cap) if pad else M
+    M = max(max((len(x) for x in around), default=1), 1)
+    M = _ceil_bucket(M, (16, 32), 16) if pad else M
     out = np.full((V, M), fill, dtype=np.int64)
-    for v, fs in enumerate(near):
-        out[v, : min(len(fs), M)] = fs[:M]
+    for v, fs in enumerate(around):
+        out[v, : len(fs)] = fs
     return out
 
 
@@ -113,8 +100,8 @@ class TemplateArrays(eqx.Module):
         For stage 4: the joint whose ``z`` each joint takes (the branching joint for side-vein
         joints, itself otherwise).
     vertex_faces : (V, m) int
-        The faces within one edge of each vertex (around it and its neighbours), padded with a
-        placeholder face: the candidates for a silhouette sample's nearest triangle.
+        The faces around each vertex, padded with a placeholder face: with those of a sample's
+        four nearest vertices, the candidates for its nearest triangle.
     length : () float
         The template's base-to-tip length, cm.
     """
@@ -248,10 +235,9 @@ class Layout:
         jvalid[1:n] = True
         cvalid = np.zeros(C, dtype=bool)
         cvalid[:n_coef] = True
-        # faces near each vertex (around it and around its neighbours), padded with the
-        # (invalid) placeholder face F - 1: a silhouette sample's nearest triangle is among
-        # those of its nearest vertex
-        vf = _faces_near_vertices(faces, verts, V, F - 1 if F > faces.shape[0] else 0, pad)
+        # faces around each vertex, padded with the (invalid) placeholder face F - 1: a
+        # silhouette sample's nearest triangle is among those of its few nearest vertices
+        vf = _faces_near_vertices(faces, verts.shape[0], V, F - 1 if F > faces.shape[0] else 0, pad)
         restart = np.arange(J)
         for v in veins[1:]:
             restart[v[1:]] = v[0]

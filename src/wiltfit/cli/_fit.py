@@ -257,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
     if res.traits is None:
         raise WiltfitError("the fit produced no finite leaf shape; nothing written")
 
-    summary = _summary(res, paths[0], args, px, base, template_desc, seconds)
+    summary = _summary(res, paths[0], args.view, px, base, template_desc, seconds)
     out = Path(args.out)
     write_outputs(out, res, photo, summary, target_mask=_target_mask(res, photo, base, args.view))
     traits = res.traits
@@ -272,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _summary(res, photo_path, args, px, base, template_desc, seconds) -> dict:
+def _summary(res, photo_path, view, px, base, template_desc, seconds) -> dict:
     """fit.json's content: the fit's own summary and how it was made."""
     from .. import __version__
 
@@ -280,7 +280,7 @@ def _summary(res, photo_path, args, px, base, template_desc, seconds) -> dict:
     summary.update(
         {
             "photo": str(photo_path),
-            "view": args.view,
+            "view": view,
             "px_per_cm": px,
             "base_px_given": list(base) if base is not None else None,
             "template": template_desc,
@@ -342,7 +342,7 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
                 row.update(tip_drop_cm=f"{tr.tip_drop_cm:.4f}", droop_angle_deg=f"{tr.droop_angle_deg:.3f}",
                            projected_area_cm2=f"{tr.projected_area_cm2:.4f}",
                            projected_area_ratio=f"{tr.projected_area_ratio:.4f}")
-                summary = _summary(res, path, args, px, base, template_desc, seconds)
+                summary = _summary(res, path, args.view, px, base, template_desc, seconds)
                 write_outputs(tmp / name, res, photo, summary,
                               target_mask=_target_mask(res, photo, base, args.view))
             if not ok:

@@ -35,7 +35,7 @@ from ._result import FitResult, fit_quality, iou, render_mask
 from ._starts import candidates, centreline, pick_diverse
 from ._template import N_POSE, OFFSET_PX, Layout
 
-__all__ = ["View", "fit_views", "fit_photo", "fit_series", "fit_batch", "guess_base", "N_TRACKS"]
+__all__ = ["View", "fit_views", "fit_photo", "photo_view", "fit_series", "fit_batch", "guess_base", "N_TRACKS"]
 
 #: Candidate starts carried through every stage (the batch size of the one compiled solve).
 N_TRACKS = 4
@@ -476,6 +476,28 @@ def fit_photo(
     WiltfitError
         If no leaf is found in the photo, or a parameter is invalid.
     """
+    v = photo_view(photo, px_per_cm=px_per_cm, base=base, view=view)
+    return fit_views([v], template, **kwargs)
+
+
+def photo_view(
+    photo,
+    *,
+    px_per_cm: float,
+    base: tuple[float, float] | None = None,
+    view: str = "side",
+) -> View:
+    """The :class:`View` that :func:`fit_photo` fits: the photo's leaf silhouette (a side
+    view's stem and a top view's petiole cut off; where a stem meets the leaf, the base hint)
+    and its orthographic camera. Frames of :func:`fit_series` are made the same way.
+
+    Parameters are :func:`fit_photo`'s.
+
+    Raises
+    ------
+    WiltfitError
+        If no leaf is found in the photo, or a parameter is invalid.
+    """
     from ..images import check_positive, finite_vector
 
     s = check_positive(px_per_cm, "px_per_cm")
@@ -492,8 +514,7 @@ def fit_photo(
             sdf = None
             if base is None:  # where the stem meets the leaf: the base, as a hint
                 base = stem_base
-    v = View.orthographic(mask, px_per_cm=s, view=view, base=base, sdf=sdf)
-    return fit_views([v], template, **kwargs)
+    return View.orthographic(mask, px_per_cm=s, view=view, base=base, sdf=sdf)
 
 
 def _without_stem(mask: np.ndarray, photo):

@@ -25,6 +25,9 @@ import logging
 import os
 import sys
 
+from .._cache import cache_dir as cache_dir  # the cache batch workers share
+from .._cache import enable_cache as _enable_cache
+
 log = logging.getLogger("wiltfit")
 
 #: The files ``wiltfit fit`` writes into DIR.
@@ -99,30 +102,6 @@ def _positive(x, name: str) -> float:
     from ..images import check_positive
 
     return check_positive(x, name)
-
-
-def cache_dir() -> str:
-    """Folder of the persistent JAX compilation cache used by the command line."""
-    env = os.environ.get("WILTFIT_CACHE_DIR")
-    if env:
-        return env
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "wiltfit", "jax")
-
-
-def _enable_cache() -> None:
-    import jax
-
-    path = cache_dir()
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError as e:  # an unwritable cache only costs time
-        log.debug("compilation cache disabled: %s", e)
-        return
-    jax.config.update("jax_compilation_cache_dir", path)
-    # Cache every compile: the solver's are the slow ones, but even small ones add up.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def _check_out(out, allowed=OUTPUTS) -> None:

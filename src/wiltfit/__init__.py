@@ -18,6 +18,7 @@ from ._errors import WiltfitError as WiltfitError
 # module -> the public names it provides
 _EXPORTS = {
     "animate": ('Wilt', 'wilt', 'write_glb'),
+    "batch": ('fit_manifest', 'read_manifest'),
     "camera": ('OrthographicCamera', 'PinholeCamera', 'gravity_in_leaf', 'leaf_rotation', 'side_camera', 'top_camera'),
     "collision": ('avoid_self_intersection', 'self_intersections'),
     "constraints": ('apply_constraints', 'constrained_pose', 'constraint_residuals'),
@@ -60,6 +61,7 @@ def __dir__():
 
 if TYPE_CHECKING:  # static analysers and IDEs see plain imports
     from .animate import Wilt as Wilt, wilt as wilt, write_glb as write_glb
+    from .batch import fit_manifest as fit_manifest, read_manifest as read_manifest
     from .camera import OrthographicCamera as OrthographicCamera, PinholeCamera as PinholeCamera, gravity_in_leaf as gravity_in_leaf, leaf_rotation as leaf_rotation, side_camera as side_camera, top_camera as top_camera
     from .collision import avoid_self_intersection as avoid_self_intersection, self_intersections as self_intersections
     from .constraints import apply_constraints as apply_constraints, constrained_pose as constrained_pose, constraint_residuals as constraint_residuals

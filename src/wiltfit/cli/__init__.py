@@ -16,7 +16,7 @@ import sys
 from .._errors import WiltfitError
 
 # Subcommand modules, in the order `wiltfit --help` lists them.
-_COMMANDS = ["_demo", "_fit", "_synth", "_animate"]
+_COMMANDS = ["_demo", "_fit", "_batch", "_synth", "_animate"]
 
 log = logging.getLogger("wiltfit")
 

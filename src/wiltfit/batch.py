@@ -83,9 +83,10 @@ LOCAL_CHUNK = 8
 RETRIES = 2
 #: traits.csv is rewritten at most this often while a batch runs, s.
 REWRITE_S = 1.0
-#: Threads per worker process of a LocalCluster, unless told (see the README: 2 processes of 1
-#: thread beat 1 process of 2 threads on a 2-core machine).
-THREADS_PER_WORKER = 1
+#: Threads per worker process of ``workers="auto"``: on a 2-core machine one process of two
+#: threads fitted a small batch about 10 % faster than two processes of one thread (each
+#: process loads the compiled solver once; see the README).
+AUTO_THREADS = 2
 #: The solvers a batch can use (:func:`wiltfit.fit_photo`'s names).
 SOLVERS = ("levenberg-marquardt", "dogleg", "gauss-newton", "bfgs")
 
@@ -875,7 +876,7 @@ class _OnDask:
             on_rows(sum(len(u.rows) for u in chunk))
 
 
-def _executor(workers, threads_per_worker, scheduler):
+def _executor(workers, threads_per_worker, scheduler, auto=False):
     if scheduler is not None:
         try:
             from distributed import Client
@@ -893,12 +894,14 @@ def _executor(workers, threads_per_worker, scheduler):
             client = Client(scheduler)
             return _OnDask(client, [client])
         raise WiltfitError(f"scheduler must be an address (tcp://HOST:PORT), a distributed.Client or a cluster; got {type(scheduler).__name__}")
-    if workers == 1:
+    if workers == 1 and not auto:
         return _InProcess()
     from distributed import Client, LocalCluster
 
+    cores = os.cpu_count() or 1
+    threads = threads_per_worker or (AUTO_THREADS if auto else max(1, cores // workers))
     cluster = LocalCluster(
-        n_workers=workers, threads_per_worker=threads_per_worker or THREADS_PER_WORKER, processes=True,
+        n_workers=workers, threads_per_worker=threads, processes=True,
         dashboard_address=None, silence_logs=logging.ERROR,
     )
     client = Client(cluster)
@@ -906,8 +909,8 @@ def _executor(workers, threads_per_worker, scheduler):
 
 
 def _n_workers(workers) -> int:
-    if workers == "auto" or workers is None:
-        return max(1, (os.cpu_count() or 1) // THREADS_PER_WORKER)
+    if workers == "auto":
+        return max(1, (os.cpu_count() or 1) // AUTO_THREADS)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise WiltfitError(f"workers must be a positive integer or 'auto'; got {workers!r}")
     return workers
@@ -1030,9 +1033,11 @@ def fit_manifest(
         resumed.
     workers : int or "auto"
         1 (default): fit in this process, no Dask. N > 1: a ``distributed.LocalCluster`` of N
-        worker processes. ``"auto"``: one worker process per CPU core.
+        worker processes. ``"auto"``: a LocalCluster using every core, one process per
+        :data:`AUTO_THREADS` cores.
     threads_per_worker : int, optional
-        Threads of each LocalCluster worker (default :data:`THREADS_PER_WORKER`).
+        Threads of each LocalCluster worker (default: the cores shared among the workers;
+        :data:`AUTO_THREADS` for ``"auto"``).
     scheduler : str, distributed.Client or cluster, optional
         An existing Dask cluster instead: a scheduler address (``"tcp://HOST:PORT"``), a
         client, or a cluster object (``dask_jobqueue.SLURMCluster``, ``LocalCluster``, ...).
@@ -1073,7 +1078,7 @@ def fit_manifest(
     from tqdm.auto import tqdm
 
     m = manifest if isinstance(manifest, Manifest) else read_manifest(manifest)
-    if scheduler is not None and workers not in (1, None):
+    if scheduler is not None and workers != 1:
         raise WiltfitError("give workers= or scheduler=, not both")
     n_workers = _n_workers(workers) if scheduler is None else 1
     if threads_per_worker is not None and (isinstance(threads_per_worker, bool) or not isinstance(threads_per_worker, int) or threads_per_worker < 1):
@@ -1105,7 +1110,7 @@ def fit_manifest(
             bad_rows.append((r, series))
     n_before = len(records)
 
-    executor = _executor(n_workers, threads_per_worker, scheduler)  # before anything is written
+    executor = _executor(n_workers, threads_per_worker, scheduler, auto=workers == "auto")  # before anything is written
     with executor:
         if out_dir is not None:
             out_dir.mkdir(exist_ok=True)

@@ -67,7 +67,7 @@ def register(subparsers) -> None:
     where = p.add_mutually_exclusive_group()
     where.add_argument(
         "--workers", type=_workers, default=1, metavar="N",
-        help="worker processes of a local Dask cluster; 'auto': one per CPU core (default 1: this process, no Dask)",
+        help="worker processes of a local Dask cluster; 'auto': every core, 2 threads a process (default 1: this process, no Dask)",
     )
     where.add_argument(
         "--scheduler", metavar="ADDR",
@@ -75,7 +75,7 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--threads-per-worker", type=_positive_int, default=None, metavar="T",
-        help="threads of each --workers process (default 1)",
+        help="threads of each --workers process (default: the cores shared among them)",
     )
     p.add_argument("--chunk-size", type=_positive_int, default=None, metavar="K", help="rows per task (default: automatic)")
     p.add_argument("--retry-errors", action="store_true", help="fit again the rows an earlier run recorded as errors")

@@ -1,0 +1,183 @@
+"""A batch of leaves with different templates through ``fit_manifest``: seconds per leaf with
+compiling included, against compiling for every leaf, and what a new ``wiltfit fit`` process
+pays with a cold and with a warm persistent compilation cache.
+
+N leaves, each with its own template: even rows a preset (cucumber, a different length each;
+every fourth a watermelon) photographed by ``wiltfit.synth``, odd rows a leaf of
+``tests/leafgen.py`` (its own outlines) with its template rebuilt from its flat scan. Templates
+of one size bucket share one compiled solver, so the batch compiles once per bucket.
+
+    python benchmarks/bench_batch.py [--n 4] [--size 240x180] [--baseline-rows 2]
+
+Prints, all measured in this run:
+
+- the batch: wall seconds per leaf (compiling included), the buckets, the XLA compiles and
+  their seconds (persistent cache off: every compile is a real one);
+- the baseline: the first ``--baseline-rows`` rows fitted with ``jax.clear_caches()`` before
+  each, which makes every leaf compile its solver again as a per-template compile would;
+- ``wiltfit fit`` on row 0 in a new process, with an empty cache folder and again with it warm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))
+
+
+def _cases(folder: Path, n: int, size: tuple[int, int]) -> list[dict]:
+    """Write the photos (and scans) into ``folder``; the manifest's rows."""
+    import cv2
+
+    import leafgen
+    from wiltfit.model import LeafModel
+    from wiltfit.synth import make_case
+
+    def save(path, rgb):
+        cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+
+    rows = []
+    for i in range(n):
+        name = f"leaf{i:02d}"
+        if i % 2 == 0:
+            preset = "watermelon" if i % 4 == 2 else "cucumber"
+            length = 8.0 + i
+            case = make_case(i, model=LeafModel.from_preset(preset, length_cm=length), image_size=size, view="side")
+            save(folder / f"{name}.png", case.photo)
+            rows.append(dict(photo=f"{name}.png", preset=preset, length_cm=length, px_per_cm=case.truth["px_per_cm"]))
+        else:
+            case = leafgen.make_case(i, view="side", image_size=size, px_per_cm=size[0] / 16)
+            save(folder / f"{name}.png", case.photos["side"])
+            save(folder / f"{name}_scan.png", case.scan)
+            rows.append(dict(photo=f"{name}.png", template=f"{name}_scan.png", template_px_per_cm=case.scan_px_per_cm,
+                             px_per_cm=case.px_per_cm["side"]))
+    return rows
+
+
+def _write_manifests(folder: Path, rows: list[dict]) -> Path:
+    """One manifest per template kind would need two runs; a manifest has one kind (template or
+    preset), so the scans and presets go in two manifests fitted one after the other."""
+    import csv
+
+    out = []
+    for kind, cols in (("preset", ["photo", "preset", "length_cm", "px_per_cm"]),
+                       ("template", ["photo", "template", "template_px_per_cm", "px_per_cm"])):
+        these = [r for r in rows if kind in r]
+        if not these:
+            continue
+        path = folder / f"manifest_{kind}.csv"
+        with open(path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=cols)
+            w.writeheader()
+            w.writerows(these)
+        out.append(path)
+    return out
+
+
+class _Compiles:
+    """Counts XLA compiles (and their seconds) through JAX's monitoring events."""
+
+    def __init__(self):
+        import jax
+
+        self.n, self.seconds = 0, 0.0
+        jax.monitoring.register_event_duration_secs_listener(self._on)
+
+    def _on(self, event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            self.n += 1
+            self.seconds += duration
+
+    def snapshot(self):
+        return self.n, self.seconds
+
+
+def _template(row, folder):
+    from wiltfit import LeafModel, load_image
+
+    if "preset" in row:
+        return LeafModel.from_preset(row["preset"], length_cm=row["length_cm"])
+    return LeafModel.from_scan(load_image(folder / row["template"]), px_per_cm=row["template_px_per_cm"])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=4, help="leaves (each with its own template)")
+    ap.add_argument("--size", default="240x180", help="photo size WxH, px")
+    ap.add_argument("--baseline-rows", type=int, default=2, help="rows of the compile-every-leaf baseline")
+    ap.add_argument("--no-cli", action="store_true", help="skip the wiltfit fit subprocess timings")
+    a = ap.parse_args(argv)
+    W, H = (int(x) for x in a.size.split("x"))
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import wiltfit
+    from wiltfit.fit._fit import _layout
+
+    compiles = _Compiles()
+    work = Path(tempfile.mkdtemp(prefix="bench_batch_"))
+    rows = _cases(work, a.n, (W, H))
+    manifests = _write_manifests(work, rows)
+    buckets = {tuple(sorted(_layout(_template(r, work), 1).size.items())) for r in rows}
+    print(f"{a.n} leaves, {len(buckets)} size buckets, photos {W}x{H} px, in {work}", flush=True)
+
+    # ---- the batch (persistent cache off: every compile counted is a real one)
+    n0, s0 = compiles.snapshot()
+    t0 = time.perf_counter()
+    tables = [wiltfit.fit_manifest(m, work / f"out_{m.stem}", cache=False, progress=False) for m in manifests]
+    wall = time.perf_counter() - t0
+    n1, s1 = compiles.snapshot()
+    import pandas as pd
+
+    df = pd.concat(tables, ignore_index=True)
+    print(f"batch: {wall:.1f} s for {len(df)} leaves = {wall / len(df):.1f} s per leaf, compiling included; "
+          f"{n1 - n0} XLA compiles, {s1 - s0:.1f} s of compiling; statuses {df['status'].value_counts().to_dict()}")
+    print(f"  per-row fit_seconds: {', '.join(f'{x:.1f}' for x in df['fit_seconds'])}")
+
+    # ---- baseline: a compile for every leaf
+    k = min(a.baseline_rows, len(rows))
+    per = []
+    for r in rows[:k]:
+        tpl = _template(r, work)
+        photo = wiltfit.load_image(work / r["photo"])
+        jax.clear_caches()
+        n0, s0 = compiles.snapshot()
+        t0 = time.perf_counter()
+        wiltfit.fit_photo(photo, template=tpl, px_per_cm=r["px_per_cm"])
+        per.append(time.perf_counter() - t0)
+        n1, s1 = compiles.snapshot()
+        print(f"  baseline row {r['photo']}: {per[-1]:.1f} s, {n1 - n0} compiles, {s1 - s0:.1f} s compiling", flush=True)
+    if per:
+        base = float(np.mean(per))
+        print(f"baseline (jax.clear_caches() before each of {k} rows): {base:.1f} s per leaf; "
+              f"the batch is {base / (wall / len(df)):.1f}x faster per leaf at N={len(df)}")
+
+    # ---- wiltfit fit in a new process, cold and warm cache
+    if not a.no_cli:
+        r = next(x for x in rows if "preset" in x)
+        cache = Path(tempfile.mkdtemp(prefix="bench_batch_cache_"))
+        env = dict(os.environ, WILTFIT_CACHE_DIR=str(cache), JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
+        cmd = [sys.executable, "-m", "wiltfit", "-q", "fit", str(work / r["photo"]), "--leaf", r["preset"],
+               "--length-cm", str(r["length_cm"]), "--px-per-cm", str(r["px_per_cm"])]
+        times = {}
+        for label in ("cold", "warm"):
+            out = work / f"cli_{label}"
+            t0 = time.perf_counter()
+            p = subprocess.run(cmd + ["--out", str(out)], env=env, capture_output=True, text=True)
+            times[label] = time.perf_counter() - t0
+            print(f"wiltfit fit, new process, {label} cache: {times[label]:.1f} s (exit {p.returncode})", flush=True)
+        print(f"  a warm cache saves {times['cold'] - times['warm']:.1f} s per process ({times['cold'] / times['warm']:.1f}x)")
+
+
+if __name__ == "__main__":
+    main()

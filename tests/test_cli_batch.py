@@ -332,7 +332,7 @@ def test_a_killed_batch_resumes_without_fitting_a_row_twice(leaf, tmp_path, cach
     manifest = _write_manifest(tmp_path / "m.csv", ["photo", "preset", "length_cm", "px_per_cm"], _good_rows(leaf, tmp_path, names))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "wiltfit", "-q", "batch", str(manifest), "--out", str(out)]
-    first = subprocess.Popen(cmd, env=_env(cache_dir), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(cmd, env=_env(cache_dir), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         _wait_for(lambda: len(list(out.glob("*/row.json"))) >= 2, LIMIT_S, "two rows done", first)
         first.send_signal(signal.SIGKILL)  # no chance to tidy up

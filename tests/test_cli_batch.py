@@ -394,10 +394,11 @@ def dask_cluster(tmp_path_factory, cache_dir):
         for p in procs[::-1]:
             if p.poll() is None:
                 p.terminate()
+        deadline = time.monotonic() + 10
         for p in procs:
             try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:  # a worker still trying to say goodbye
                 p.kill()
                 p.wait()
 

@@ -191,6 +191,7 @@ def test_a_leaf_s_rows_are_fitted_as_a_series_in_time_order(bad_rows_run):
     assert [f["time"] for f in fits] == ["1", "2", "3"] and {f["leaf"] for f in fits} == {"A"}
 
 
+@pytest.mark.slow
 def test_a_rerun_of_a_finished_batch_fits_nothing(bad_rows_run, monkeypatch):
     import wiltfit.fit
 

@@ -1,0 +1,308 @@
+"""What a worker runs: a chunk of rows of one size bucket fitted, and each row's folder written.
+
+The same functions run in this process (``workers=1``) and in Dask workers. A row's folder is
+built under a temporary name and renamed into place with its record (``row.json``) inside, so
+it is complete or absent; a chunk that runs again after its worker died skips the rows already
+recorded.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from .._errors import WiltfitError
+from ._manifest import RECORD, ROW_FILES, STATUSES, TRAITS, Manifest, ManifestRow, TemplateSpec, _one_line
+
+log = logging.getLogger("wiltfit")
+
+
+@dataclass(frozen=True, eq=False)
+class _Unit:
+    """What is fitted together: one row, or one leaf's series (its rows in time order)."""
+
+    rows: tuple[ManifestRow, ...]
+    series: str | None = None  # the series' hash; None for a single photo
+
+    @property
+    def first(self) -> int:
+        return min(r.index for r in self.rows)
+
+
+def _units(m: Manifest) -> list[_Unit]:
+    units = [_Unit((r,)) for r in m.rows if not r.error and not r.leaf]
+    for leaf, idx in m.series.items():
+        if idx:
+            units.append(_Unit(tuple(m.rows[i] for i in idx), m.series_hash[leaf]))
+    units.sort(key=lambda u: u.first)
+    return units
+
+
+@dataclass(frozen=True)
+class _Options:
+    out: str | None
+    solver: str
+    cache: bool
+    retry_errors: bool
+    run: str
+
+
+# ----------------------------------------------------------------------------- records
+def _record(row: ManifestRow, status: str, message: str, *, series, run: str, res=None, seconds=None) -> dict:
+    import socket
+
+    from .. import __version__
+
+    rec = {
+        "id": row.id, "line": row.line, "hash": row.hash, "series": series, "status": status, "message": message,
+        "traits": None, "iou": None, "boundary_px": None, "fit_seconds": seconds,
+        "photo": row.cell("photo"), "leaf": row.leaf or None, "time": row.time or None,
+        "worker": f"{socket.gethostname()}:{os.getpid()}",
+        "finished": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+        "run": run, "wiltfit_version": __version__,
+    }
+    if res is not None:
+        if res.traits is not None:
+            tr = res.traits.as_dict()
+            rec["traits"] = {k: tr[k] for k in TRAITS}
+        rec["iou"] = float(res.iou)
+        rec["boundary_px"] = float(res.boundary_px)
+    return _finite(rec)
+
+
+def _finite(x):
+    from ..cli._fit import _finite as f
+
+    return f(x)
+
+
+def _read_record(folder: Path) -> dict | None:
+    try:
+        rec = json.loads((folder / RECORD).read_text())
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) else None
+
+
+def _is_done(rec: dict | None, row: ManifestRow, series: str | None, opt: _Options, folder: Path | None) -> bool:
+    """Whether ``rec`` (a row folder's record) is this row's result, so the row is not fitted
+    again."""
+    if not rec or rec.get("hash") != row.hash or rec.get("series") != series or rec.get("id") != row.id:
+        return False
+    status = rec.get("status")
+    if status not in STATUSES:
+        return False
+    if status == "error":
+        return not opt.retry_errors or rec.get("run") == opt.run
+    return folder is None or all((folder / f).is_file() for f in ROW_FILES)
+
+
+def _store(opt: _Options, row: ManifestRow, rec: dict, write: Callable[[Path], None] | None = None) -> dict:
+    """Write ``DIR/<id>/`` atomically: ``row.json`` and, through ``write(tmp)``, the fit's
+    files. A failure to write becomes the row's error, not on disk (a rerun fits it again)."""
+    if opt.out is None:
+        return rec
+    from .. import _atomic
+
+    folder = Path(opt.out) / row.id
+    data = (json.dumps(rec, indent=1, allow_nan=False) + "\n").encode()
+    try:
+        if write is None:
+            with _atomic.folder(folder) as tmp:
+                (tmp / RECORD).write_bytes(data)
+        else:
+            write(data)
+    except Exception as e:  # noqa: BLE001 - the batch goes on
+        on_disk = _read_record(folder)
+        if on_disk and on_disk.get("run") == opt.run and on_disk.get("hash") == row.hash:
+            return on_disk  # another run of this task (a retry) got there first
+        log.debug("writing %s failed", folder, exc_info=True)
+        return {**rec, "status": "error", "message": f"could not write {folder}: {_one_line(e)}", "traits": None, "_unsaved": True}
+    return rec
+
+
+# ----------------------------------------------------------------------------- worker side
+_PREPARED: set = set()
+_TEMPLATES: "OrderedDict[TemplateSpec, Any]" = OrderedDict()
+_TEMPLATE_CACHE = 16
+
+
+def _prepare_process(cache: bool) -> None:
+    """x64 and, unless told not to, the persistent compilation cache, as ``wiltfit fit`` sets
+    them; once per process (this one, or a Dask worker)."""
+    if "x64" not in _PREPARED:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        logging.getLogger("jax").setLevel(logging.WARNING)
+        _PREPARED.add("x64")
+    if cache and "cache" not in _PREPARED:
+        from .._cache import enable_cache
+
+        enable_cache()
+        _PREPARED.add("cache")
+
+
+def _template(spec: TemplateSpec):
+    """The template's LeafModel, built once per process (the last few kept)."""
+    tpl = _TEMPLATES.get(spec)
+    if tpl is not None:
+        _TEMPLATES.move_to_end(spec)
+        return tpl
+    from ..images import load_image
+    from ..model import LeafModel
+
+    if spec.kind == "scan":
+        scan = load_image(spec.source)
+        for nm, q in (("template_base", spec.base), ("template_tip", spec.tip)):
+            if q is not None and not (0 <= q[0] < scan.shape[1] and 0 <= q[1] < scan.shape[0]):
+                raise WiltfitError(f"{nm} {q[0]:g},{q[1]:g} lies outside the scan ({scan.shape[1]}x{scan.shape[0]} px)")
+        tpl = LeafModel.from_scan(scan, px_per_cm=spec.scale, base=spec.base, tip=spec.tip)
+    else:
+        tpl = LeafModel.from_preset(spec.source, length_cm=spec.scale)
+    _TEMPLATES[spec] = tpl
+    while len(_TEMPLATES) > _TEMPLATE_CACHE:
+        _TEMPLATES.popitem(last=False)
+    return tpl
+
+
+def _bucket_of(spec: TemplateSpec, cache: bool) -> tuple:
+    """``("ok", key)`` with the template's size bucket (the shapes of its padded arrays: one
+    compiled solver per key), or ``("error", why)``."""
+    _prepare_process(cache)
+    try:
+        tpl = _template(spec)
+        import jax
+
+        from ..fit._fit import _layout
+
+        lay = _layout(tpl, 1)
+        return ("ok", tuple(tuple(int(n) for n in a.shape) for a in jax.tree_util.tree_leaves(lay.arrays)))
+    except WiltfitError as e:
+        return ("error", _one_line(e))
+    except Exception as e:  # noqa: BLE001
+        log.debug("template %s failed", spec, exc_info=True)
+        return ("error", f"unexpected {type(e).__name__}: {_one_line(e)}")
+
+
+def _fit_chunk(units: Sequence[_Unit], opt: _Options, on_rows: Callable[[int], None] | None = None) -> list[dict]:
+    """Fit a chunk (units of one size bucket) and write each row's folder; the records."""
+    _prepare_process(opt.cache)
+    out = []
+    for u in units:
+        out += _fit_unit(u, opt)
+        if on_rows is not None:
+            on_rows(len(u.rows))
+    return out
+
+
+def _fit_unit(u: _Unit, opt: _Options) -> list[dict]:
+    if opt.out is not None:
+        folders = [Path(opt.out) / r.id for r in u.rows]
+        recs = [_read_record(f) for f in folders]
+        if all(_is_done(rec, r, u.series, opt, f) for rec, r, f in zip(recs, u.rows, folders)):
+            return recs  # done already (this task runs again after its worker died)
+    try:
+        template = _template(u.rows[0].template)
+    except WiltfitError as e:
+        return [_store(opt, r, _record(r, "error", f"template: {_one_line(e)}", series=u.series, run=opt.run)) for r in u.rows]
+    if u.series is None:
+        return [_fit_single(u.rows[0], template, opt)]
+    return _fit_frames(u, template, opt)
+
+
+def _unexpected(e: Exception, row: ManifestRow) -> str:
+    log.debug("row %s (%s) failed", row.id, row.cell("photo"), exc_info=True)
+    return f"unexpected {type(e).__name__}: {_one_line(e)}"
+
+
+def _load_photo(row: ManifestRow):
+    from ..images import load_image
+
+    photo = load_image(row.photo)
+    H, W = photo.shape[:2]
+    if row.base is not None and not (0 <= row.base[0] < W and 0 <= row.base[1] < H):
+        raise WiltfitError(f"base {row.cell('base')} lies outside the photo ({W}x{H} px)")
+    return photo
+
+
+def _fit_single(row: ManifestRow, template, opt: _Options) -> dict:
+    import wiltfit.fit
+
+    try:
+        photo = _load_photo(row)
+        t0 = time.perf_counter()
+        res = wiltfit.fit.fit_photo(
+            photo, template=template, px_per_cm=row.px_per_cm, base=row.base, view=row.view, solver=opt.solver
+        )
+        seconds = time.perf_counter() - t0
+    except WiltfitError as e:
+        return _store(opt, row, _record(row, "error", _one_line(e), series=None, run=opt.run))
+    except Exception as e:  # noqa: BLE001 - one row's failure does not end the batch
+        return _store(opt, row, _record(row, "error", _unexpected(e, row), series=None, run=opt.run))
+    return _store_fit(opt, row, res, photo, seconds, None)
+
+
+def _fit_frames(u: _Unit, template, opt: _Options) -> list[dict]:
+    import wiltfit.fit
+
+    from ..fit import photo_view
+
+    recs: dict[str, dict] = {}
+    good = []
+    for r in u.rows:
+        try:
+            photo = _load_photo(r)
+            good.append((r, photo, photo_view(photo, px_per_cm=r.px_per_cm, base=r.base, view=r.view)))
+        except WiltfitError as e:
+            recs[r.id] = _store(opt, r, _record(r, "error", _one_line(e), series=u.series, run=opt.run))
+        except Exception as e:  # noqa: BLE001
+            recs[r.id] = _store(opt, r, _record(r, "error", _unexpected(e, r), series=u.series, run=opt.run))
+    if good:
+        t0 = time.perf_counter()
+        try:
+            results = wiltfit.fit.fit_series([[v] for _, _, v in good], template, solver=opt.solver)
+            failure = None
+        except WiltfitError as e:
+            failure = _one_line(e)
+        except Exception as e:  # noqa: BLE001
+            failure = _unexpected(e, good[0][0])
+        seconds = (time.perf_counter() - t0) / len(good)  # a series' time, shared among its frames
+        for k, (r, photo, _) in enumerate(good):
+            if failure is not None:
+                recs[r.id] = _store(opt, r, _record(r, "error", failure, series=u.series, run=opt.run))
+            else:
+                recs[r.id] = _store_fit(opt, r, results[k], photo, seconds, u.series)
+    return [recs[r.id] for r in u.rows]
+
+
+def _store_fit(opt: _Options, row: ManifestRow, res, photo, seconds: float, series) -> dict:
+    if res.traits is None:
+        rec = _record(row, "error", "the fit produced no finite leaf shape", series=series, run=opt.run, res=res, seconds=seconds)
+        return _store(opt, row, rec)
+    status = "fitted" if res.converged else "not_converged"
+    message = "" if res.converged else _one_line(res.message or res.result)
+    rec = _record(row, status, message, series=series, run=opt.run, res=res, seconds=seconds)
+    if opt.out is None:
+        return rec
+
+    def write(record_bytes: bytes) -> None:
+        from ..cli._fit import _summary, _target_mask, write_outputs
+
+        summary = _summary(res, row.cell("photo"), row.view, row.px_per_cm, row.base, row.template.describe(), seconds)
+        summary.update(id=row.id, manifest_line=row.line, leaf=row.leaf or None, time=row.time or None)
+        write_outputs(
+            Path(opt.out) / row.id, res, photo, summary,
+            target_mask=_target_mask(res, photo, row.base, row.view), extra={RECORD: record_bytes},
+        )
+
+    return _store(opt, row, rec, write)
+
+

@@ -314,6 +314,16 @@ def test_a_bad_manifest_exits_2_with_one_line_and_writes_nothing(tmp_path, capsy
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
+def test_a_scheduler_that_cannot_be_reached_exits_2_and_writes_nothing(stubbed, tmp_path, capsys, monkeypatch):
+    import wiltfit.batch._run
+
+    monkeypatch.setattr(wiltfit.batch._run, "CONNECT_TIMEOUT", "1s")
+    rc = _run(["-q", "batch", str(stubbed.manifest), "--out", str(tmp_path / "out"), "--scheduler", f"tcp://127.0.0.1:{_free_port()}"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "scheduler" in err, err
+    assert not (tmp_path / "out").exists() and stubbed.calls == []
+
+
 # ----------------------------------------------------------------------------- a killed batch resumed
 def _wait_for(predicate, timeout: float, what: str, proc=None):
     t0 = time.monotonic()

@@ -36,6 +36,8 @@ REWRITE_S = 1.0
 #: threads fitted a small batch about 10 % faster than two processes of one thread (each
 #: process loads the compiled solver once; see the README).
 AUTO_THREADS = 2
+#: How long to try reaching a scheduler given by address.
+CONNECT_TIMEOUT = "20s"
 #: The solvers a batch can use (:func:`wiltfit.fit_photo`'s names).
 SOLVERS = ("levenberg-marquardt", "dogleg", "gauss-newton", "bfgs")
 
@@ -135,7 +137,7 @@ def _executor(workers, threads_per_worker, scheduler, auto=False):
             return _OnDask(scheduler)
         if isinstance(scheduler, str):
             try:
-                client = Client(scheduler, timeout="20s")
+                client = Client(scheduler, timeout=CONNECT_TIMEOUT)
             except (OSError, TimeoutError, ValueError) as e:
                 raise WiltfitError(f"cannot reach the Dask scheduler at {scheduler}: {_one_line(e) or type(e).__name__}") from None
             return _OnDask(client, [client])
@@ -215,7 +217,9 @@ def _clean(out: Path, m: Manifest) -> None:
                     pass
 
 
-def _table(m: Manifest, records: dict[str, dict]):
+def _table(m: Manifest, records: dict[str, dict], *, typed: bool = False):
+    """traits.csv as a DataFrame: the cells as the manifest has them, or (``typed``) with a
+    ``time`` column of numbers as numbers."""
     import pandas as pd
 
     cols = traits_columns(m)
@@ -237,7 +241,7 @@ def _table(m: Manifest, records: dict[str, dict]):
     df = pd.DataFrame(rows, columns=cols)
     for c in numeric:
         df[c] = pd.to_numeric(df[c], errors="coerce").astype(float)
-    if "time" in df and all(_is_number(t) for t in df["time"] if t):
+    if typed and "time" in df and all(_is_number(t) for t in df["time"] if t):
         df["time"] = [float(t) if t else math.nan for t in df["time"]]
     return df
 
@@ -311,6 +315,8 @@ def fit_manifest(
         One row per manifest row, in manifest order, with the columns of traits.csv
         (:func:`traits_columns`): ``status`` is ``fitted``, ``not_converged`` (traits and files
         written, ``message`` says why) or ``error`` (``message`` says why; traits empty).
+        Traits and ``iou``, ``boundary_px``, ``fit_seconds`` are floats (NaN where absent), a
+        ``time`` column of numbers is numbers; the other cells are the manifest's text.
 
     Raises
     ------
@@ -406,7 +412,7 @@ def fit_manifest(
                 rewrite(force=True)
     if out_dir is not None:
         _clean(out_dir, m)
-    df = _table(m, records)
+    df = _table(m, records, typed=True)
     counts = df["status"].value_counts()
     log.debug(
         "%d rows: %d fitted, %d not converged, %d errors (%d done before)", len(df), counts.get("fitted", 0),

@@ -89,23 +89,35 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    import logging as _logging
+class _QuietDask(logging.Filter):
+    """Dask's own news (workers starting, connections, ...) below an error is not ours to print."""
 
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno >= logging.ERROR or not record.name.startswith(("distributed", "dask", "tornado", "bokeh"))
+
+
+def run(args: argparse.Namespace) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
 
     from ..batch import fit_manifest
 
     quiet = bool(getattr(args, "quiet", False))
     if quiet:
-        _logging.getLogger().setLevel(_logging.ERROR)
-    logging.getLogger("distributed").setLevel(logging.ERROR)
-    with logging_redirect_tqdm(loggers=[log]):
-        df = fit_manifest(
-            args.manifest, args.out, workers=args.workers if args.scheduler is None else 1,
-            threads_per_worker=args.threads_per_worker, scheduler=args.scheduler, chunk_size=args.chunk_size,
-            retry_errors=args.retry_errors, solver=args.solver, cache=not args.no_cache, progress=not quiet,
-        )
+        logging.getLogger().setLevel(logging.ERROR)
+    quiet_dask = _QuietDask()
+    handlers = list(logging.getLogger().handlers)
+    for h in handlers:
+        h.addFilter(quiet_dask)
+    try:
+        with logging_redirect_tqdm(loggers=[log]):
+            df = fit_manifest(
+                args.manifest, args.out, workers=args.workers if args.scheduler is None else 1,
+                threads_per_worker=args.threads_per_worker, scheduler=args.scheduler, chunk_size=args.chunk_size,
+                retry_errors=args.retry_errors, solver=args.solver, cache=not args.no_cache, progress=not quiet,
+            )
+    finally:
+        for h in handlers:
+            h.removeFilter(quiet_dask)
     for status, what in (("error", "error"), ("not_converged", "not converged")):
         bad = df[df["status"] == status]
         for _, r in bad.head(SHOW_ROWS).iterrows():

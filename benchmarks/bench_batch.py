@@ -83,22 +83,32 @@ def _write_manifests(folder: Path, rows: list[dict]) -> Path:
     return out
 
 
+#: An XLA compile longer than this is counted as one of the solver's programs, s (the many
+#: small ones — array set-up, the scoring of starts — take well under a second).
+BIG_S = 1.0
+
+
 class _Compiles:
     """Counts XLA compiles (and their seconds) through JAX's monitoring events."""
 
     def __init__(self):
         import jax
 
-        self.n, self.seconds = 0, 0.0
+        self.n, self.big, self.seconds = 0, 0, 0.0
         jax.monitoring.register_event_duration_secs_listener(self._on)
 
     def _on(self, event, duration, **kw):
         if event == "/jax/core/compile/backend_compile_duration":
             self.n += 1
+            self.big += duration > BIG_S
             self.seconds += duration
 
     def snapshot(self):
-        return self.n, self.seconds
+        return self.n, self.big, self.seconds
+
+    def since(self, before) -> str:
+        n, big, sec = (a - b for a, b in zip(self.snapshot(), before))
+        return f"{n} XLA compiles ({big} over {BIG_S:g} s), {sec:.1f} s of compiling"
 
 
 def _template(row, folder):
@@ -132,17 +142,16 @@ def main(argv=None):
     print(f"{a.n} leaves, {len(buckets)} size buckets, photos {W}x{H} px, in {work}", flush=True)
 
     # ---- the batch (persistent cache off: every compile counted is a real one)
-    n0, s0 = compiles.snapshot()
+    before = compiles.snapshot()
     t0 = time.perf_counter()
     tables = [wiltfit.fit_manifest(m, work / f"out_{m.stem}", cache=False, progress=False) for m in manifests]
     wall = time.perf_counter() - t0
-    n1, s1 = compiles.snapshot()
     import pandas as pd
 
     df = pd.concat(tables, ignore_index=True)
     print(f"batch: {wall:.1f} s for {len(df)} leaves = {wall / len(df):.1f} s per leaf, compiling included; "
-          f"{n1 - n0} XLA compiles, {s1 - s0:.1f} s of compiling; statuses {df['status'].value_counts().to_dict()}")
-    print(f"  per-row fit_seconds: {', '.join(f'{x:.1f}' for x in df['fit_seconds'])}")
+          f"{compiles.since(before)}; statuses {df['status'].value_counts().to_dict()}")
+    print(f"  fit_seconds per row: {', '.join(f'{i}: {x:.1f}' for i, x in zip(df['id'], df['fit_seconds']))}")
 
     # ---- baseline: a compile for every leaf
     k = min(a.baseline_rows, len(rows))
@@ -151,12 +160,11 @@ def main(argv=None):
         tpl = _template(r, work)
         photo = wiltfit.load_image(work / r["photo"])
         jax.clear_caches()
-        n0, s0 = compiles.snapshot()
+        before = compiles.snapshot()
         t0 = time.perf_counter()
         wiltfit.fit_photo(photo, template=tpl, px_per_cm=r["px_per_cm"])
         per.append(time.perf_counter() - t0)
-        n1, s1 = compiles.snapshot()
-        print(f"  baseline row {r['photo']}: {per[-1]:.1f} s, {n1 - n0} compiles, {s1 - s0:.1f} s compiling", flush=True)
+        print(f"  baseline row {r['photo']}: {per[-1]:.1f} s, {compiles.since(before)}", flush=True)
     if per:
         base = float(np.mean(per))
         print(f"baseline (jax.clear_caches() before each of {k} rows): {base:.1f} s per leaf; "

@@ -54,7 +54,7 @@ td[data-key="thumb"] { width: 200px; padding: .2em; }
 img.thumb { width: 200px; height: auto; display: block; background: #eee; }
 .noimg { display: block; width: 200px; color: #999; font-size: .85em; }
 .status { font-weight: 600; white-space: nowrap; }
-.st-fitted { color: var(--fitted); } .st-not_converged { color: var(--not_converged); } .st-error { color: var(--error); }
+.st-fitted { color: var(--fitted); } .st-not_converged { color: var(--not_converged); } .st-error { color: var(--error); } .st-pending { color: #616161; }
 tr.flag-not_converged { background: #fff8ec; } tr.flag-error { background: #fff1f1; }
 td.msg { min-width: 10em; max-width: 22em; color: #444; font-size: .9em; }
 .links { display: block; font-size: .85em; }
@@ -109,8 +109,8 @@ __NOTES__
     o.quality = (o.boundary_px != null && o.tolerance_px) ? o.boundary_px / o.tolerance_px : null;
     return o;
   });
-  var RANK = {error: 0, not_converged: 1, fitted: 2};
-  var STATUSES = ["fitted", "not_converged", "error"];
+  var RANK = {error: 0, not_converged: 1, pending: 2, fitted: 3};
+  var STATUSES = ["fitted", "not_converged", "error", "pending"];
   var SIZES = [50, 100, 250, 1000];
 
   function fixed(d) { return function (v) { return v.toFixed(d); }; }

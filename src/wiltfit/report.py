@@ -47,7 +47,8 @@ __all__ = ["write_report", "STATUSES"]
 log = logging.getLogger("wiltfit")
 
 #: The values of traits.csv's ``status`` column, flagged ones last.
-STATUSES = ("fitted", "not_converged", "error")
+#: ``pending``: a row of a batch that is still running (or was stopped); rerun the batch.
+STATUSES = ("fitted", "not_converged", "error", "pending")
 #: Numeric columns of traits.csv that the report reads (units in the names).
 NUMERIC_COLUMNS = (
     "tip_drop_cm", "droop_angle_deg", "projected_area_cm2", "projected_area_ratio", "iou",
@@ -69,7 +70,7 @@ _FILES = "report_files"
 _THUMBS = "thumbs"
 _WIDTH_STAMP = "WIDTH"
 _MISSING = {"", "nan", "na", "n/a", "none", "null"}
-_STATUS_COLOURS = {"fitted": "#2e7d32", "not_converged": "#e69500", "error": "#c62828"}
+_STATUS_COLOURS = {"fitted": "#2e7d32", "not_converged": "#e69500", "error": "#c62828", "pending": "#757575"}
 
 
 @dataclass
@@ -442,6 +443,7 @@ def _page(folder: Path, header: list[str], rows: list[_Row], figures: list[tuple
         f'<button type="button" class="chip st-{s}" data-filter="{s}">'
         f'<b>{counts[s]}</b> {s.replace("_", " ")}</button>'
         for s in STATUSES
+        if s != "pending" or counts[s]
     )
     figs = "".join(
         f'<figure><a href="{html.escape(src)}" target="_blank"><img src="{html.escape(src)}" '

@@ -25,6 +25,9 @@ import logging
 import os
 import sys
 
+from .._cache import cache_dir as cache_dir  # the cache batch workers share
+from .._cache import enable_cache as _enable_cache
+
 log = logging.getLogger("wiltfit")
 
 #: The files ``wiltfit fit`` writes into DIR.
@@ -99,30 +102,6 @@ def _positive(x, name: str) -> float:
     from ..images import check_positive
 
     return check_positive(x, name)
-
-
-def cache_dir() -> str:
-    """Folder of the persistent JAX compilation cache used by the command line."""
-    env = os.environ.get("WILTFIT_CACHE_DIR")
-    if env:
-        return env
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "wiltfit", "jax")
-
-
-def _enable_cache() -> None:
-    import jax
-
-    path = cache_dir()
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError as e:  # an unwritable cache only costs time
-        log.debug("compilation cache disabled: %s", e)
-        return
-    jax.config.update("jax_compilation_cache_dir", path)
-    # Cache every compile: the solver's are the slow ones, but even small ones add up.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def _check_out(out, allowed=OUTPUTS) -> None:
@@ -257,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
     if res.traits is None:
         raise WiltfitError("the fit produced no finite leaf shape; nothing written")
 
-    summary = _summary(res, paths[0], args, px, base, template_desc, seconds)
+    summary = _summary(res, paths[0], args.view, px, base, template_desc, seconds)
     out = Path(args.out)
     write_outputs(out, res, photo, summary, target_mask=_target_mask(res, photo, base, args.view))
     traits = res.traits
@@ -272,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _summary(res, photo_path, args, px, base, template_desc, seconds) -> dict:
+def _summary(res, photo_path, view, px, base, template_desc, seconds) -> dict:
     """fit.json's content: the fit's own summary and how it was made."""
     from .. import __version__
 
@@ -280,7 +259,7 @@ def _summary(res, photo_path, args, px, base, template_desc, seconds) -> dict:
     summary.update(
         {
             "photo": str(photo_path),
-            "view": args.view,
+            "view": view,
             "px_per_cm": px,
             "base_px_given": list(base) if base is not None else None,
             "template": template_desc,
@@ -342,7 +321,7 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
                 row.update(tip_drop_cm=f"{tr.tip_drop_cm:.4f}", droop_angle_deg=f"{tr.droop_angle_deg:.3f}",
                            projected_area_cm2=f"{tr.projected_area_cm2:.4f}",
                            projected_area_ratio=f"{tr.projected_area_ratio:.4f}")
-                summary = _summary(res, path, args, px, base, template_desc, seconds)
+                summary = _summary(res, path, args.view, px, base, template_desc, seconds)
                 write_outputs(tmp / name, res, photo, summary,
                               target_mask=_target_mask(res, photo, base, args.view))
             if not ok:

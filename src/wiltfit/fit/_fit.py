@@ -328,7 +328,7 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args) ->
         t=t, t_se=t_se, pose=poseinfo, pose_se=pose_se, residual_px=rms, iou=min(ious), iou_per_view=ious,
         quality=quality, converged=bool(converged), result=result, message="; ".join(messages), steps=int(steps),
         vertices=world_v, joints=world_j, mesh=mesh, traits=traits, masks=masks,
-        target_masks=[v.mask for v in views], params=y, pixels=pixels,
+        target_masks=[v.mask for v in views], params=y, pixels=pixels, cost=float(r @ r),
     )
 
 
@@ -401,9 +401,11 @@ def fit_views(
         Silhouettes with their cameras (e.g. a side and a top view), fitted jointly.
     template : LeafModel
         The leaf's flat model (from its scan, or a preset of the right length).
-    solver : str or optimistix solver
-        ``"levenberg-marquardt"`` (default), ``"dogleg"``, ``"gauss-newton"``, ``"bfgs"`` or an
-        optimistix least-squares solver / minimiser instance.
+    solver : str, optimistix solver or Solver subclass
+        ``"levenberg-marquardt"`` (default), ``"dogleg"``, ``"gauss-newton"``, ``"bfgs"``, an
+        optimistix least-squares solver / minimiser instance, or a subclass of
+        :class:`wiltfit.fit._objective.Solver` that replaces each stage's solve (an internal
+        hook: the benchmarks run SciPy through it).
     starts : sequence of (azimuth_deg, inclination_deg), optional
         Starting poses (guessed from the silhouettes when absent).
     max_steps : int

@@ -38,7 +38,7 @@ from ..kinematics import pose
 from ..residual import silhouette_residual
 from ._template import N_POSE, OFFSET_PX, TemplateArrays
 
-__all__ = ["Stage", "FitArgs", "residual", "world_vertices", "Solver", "STAGES"]
+__all__ = ["Stage", "FitArgs", "residual", "world_vertices", "Solver", "get_solver", "make_args", "STAGES", "OUTCOMES"]
 
 
 @dataclass(frozen=True)
@@ -188,12 +188,33 @@ _SOLVERS = {
 OUTCOMES = ("successful", "max steps reached", "non-finite values", "singular linear system", "diverged")
 
 
+def _residual_unscaled(y, args):
+    return residual(y * args.colscale, args)
+
+
+# Compiled once for every Solver: they do not depend on the solver setting.
+_LOSS = jax.jit(jax.vmap(_loss))
+_RESIDUAL = jax.jit(_residual_unscaled)
+_JACOBIAN = jax.jit(jax.jacfwd(_residual_unscaled))
+_WORLD = jax.jit(world_vertices, static_argnums=2)
+
+
 class Solver:
     """Compiled programs for one solver setting, shared by every template, photo and stage.
 
-    ``solve(y0 (B, p), args (batched))`` runs the least-squares solve on a batch of starts, the
-    parameters scaled inside by the Jacobian's column norms at the start (so that the damping
-    treats every parameter alike); ``loss(y (B, p), args)`` is the cost of many candidates.
+    ``solve(y0 (B, p), args (batched))`` runs the least-squares solve on a batch of starts and
+    returns ``(y, outcome code (index into OUTCOMES), steps, cost)`` per start, the parameters
+    scaled inside by the Jacobian's column norms at the start (so that the damping treats every
+    parameter alike); ``loss(y (B, p), args)`` is the cost of many candidates; ``residual``,
+    ``jacobian`` (of one ``y``) and ``world`` are what the stages and the result read.
+
+    The optimistix solvers stop after an accepted step that changes every (column-scaled)
+    parameter by less than ``atol + rtol |y_i|`` and every residual by less than
+    ``atol + rtol |r_k|`` (optimistix's Cauchy test, max norm), or after ``max_steps`` steps.
+
+    A subclass may replace :meth:`solve` alone (same arguments, same returns) and be passed as
+    ``solver=`` to :func:`wiltfit.fit.fit_views`: every stage, start and result then runs as
+    usual around another solve. ``benchmarks/bench_fit_scipy.py`` runs SciPy this way.
     """
 
     def __init__(self, solver="levenberg-marquardt", *, max_steps: int = 60, rtol: float = 1e-4, atol: float = 1e-4):
@@ -204,6 +225,7 @@ class Solver:
                 raise WiltfitError(f"solver must be one of {sorted(_SOLVERS)} or an optimistix solver; got {solver!r}")
             solver = _SOLVERS[solver](rtol, atol)
         self.max_steps = int(max_steps)
+        self.rtol, self.atol = float(rtol), float(atol)
 
         def solve(y0, args):
             J = jax.jacfwd(lambda y: residual(y, args))(y0)
@@ -220,18 +242,28 @@ class Solver:
             )
             return sol.value / col, code, sol.stats["num_steps"], jnp.sum(r * r)
 
-        self.solve = jax.jit(jax.vmap(solve))
-        self.loss = jax.jit(jax.vmap(_loss))
-        self.residual = jax.jit(lambda y, a: residual(y * a.colscale, a))
-        self.jacobian = jax.jit(jax.jacfwd(lambda y, a: residual(y * a.colscale, a)))
-        self.world = jax.jit(world_vertices, static_argnums=2)
+        self._solve = jax.jit(jax.vmap(solve))
+        self.loss = _LOSS
+        self.residual = _RESIDUAL
+        self.jacobian = _JACOBIAN
+        self.world = _WORLD
+
+    def solve(self, y0, args):
+        """``(y (B, p), code (B,), steps (B,), cost (B,))`` of the solves from ``y0 (B, p)``."""
+        return self._solve(y0, args)
 
 
 _SOLVER_CACHE: dict = {}
 
 
 def get_solver(solver="levenberg-marquardt", max_steps: int = 60) -> Solver:
-    """The shared :class:`Solver` for a setting (an optimistix solver instance gets its own)."""
+    """The shared :class:`Solver` for a setting (an optimistix solver instance gets its own; a
+    :class:`Solver` subclass is built as ``solver(max_steps=max_steps)``)."""
+    if isinstance(solver, type) and issubclass(solver, Solver):
+        key = (solver, int(max_steps))
+        if key not in _SOLVER_CACHE:
+            _SOLVER_CACHE[key] = solver(max_steps=max_steps)
+        return _SOLVER_CACHE[key]
     key = (solver if isinstance(solver, str) else id(solver), int(max_steps))
     if key not in _SOLVER_CACHE:
         _SOLVER_CACHE[key] = Solver(solver, max_steps=max_steps)

@@ -143,6 +143,9 @@ class FitResult:
         The raw parameter vector (for warm starts).
     pixels : list of (V, 2) float
         The fitted mesh's vertices in each view, px.
+    cost : float
+        The objective at the fit: the sum of squares of the last stage's residual (silhouette
+        terms and priors), px².
     """
 
     t: np.ndarray
@@ -165,6 +168,7 @@ class FitResult:
     target_masks: list = field(repr=False, default_factory=list)
     params: np.ndarray = field(repr=False, default=None)
     pixels: list = field(repr=False, default_factory=list)
+    cost: float = math.nan
 
     @property
     def boundary_px(self) -> float:

@@ -16,8 +16,8 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from ._errors import WiltfitError
+from .images import check_int
 from .mesh import LeafMesh, edges_of
-from .outline import _check_int
 
 __all__ = ["Binding", "bind", "geodesic_distances", "MODES"]
 
@@ -104,7 +104,7 @@ def bind(mesh: LeafMesh, mode: str = "nearest", *, k: int = 6) -> Binding:
     if mode == "nearest":
         j = np.argmin(d, axis=1)[:, None]
         return Binding(j, np.ones((V, 1)), "nearest")
-    k = _check_int("k", k, 2)
+    k = check_int(k, "k", 2)
     k = min(k, n)
     order = np.argsort(d, axis=1, kind="stable")
     j = order[:, :k]

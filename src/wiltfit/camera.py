@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._errors import WiltfitError
+from .images import check_positive, finite_vector
 
 __all__ = [
     "OrthographicCamera",
@@ -34,17 +35,6 @@ __all__ = [
 ]
 
 VIEWS = ("side", "top")
-
-
-def _as_vector(x, n: int, name: str) -> np.ndarray:
-    a = np.asarray(x, dtype=float)
-    if a.ndim != 1:
-        raise WiltfitError(f"{name} must be a vector of {n} numbers; got ndim {a.ndim}")
-    if a.shape != (n,):
-        raise WiltfitError(f"{name} must have shape ({n},); got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise WiltfitError(f"{name} must be finite; got {a.tolist()}")
-    return a
 
 
 def _check_points(points) -> Array:
@@ -140,10 +130,8 @@ def top_camera(px_per_cm: float, anchor: Float[ArrayLike, "2"]) -> OrthographicC
 
 
 def _ortho(view, px_per_cm, anchor) -> OrthographicCamera:
-    s = float(px_per_cm)
-    if not np.isfinite(s) or s <= 0:
-        raise WiltfitError(f"px_per_cm must be a positive number; got {px_per_cm!r}")
-    a = _as_vector(anchor, 2, "anchor")
+    s = check_positive(px_per_cm, "px_per_cm")
+    a = finite_vector(anchor, "anchor", 2, "a pixel (u, v)")
     return OrthographicCamera(jnp.asarray(s), jnp.asarray(a), view=view)
 
 
@@ -197,7 +185,7 @@ class PinholeCamera(eqx.Module):
             raise WiltfitError(f"R must have shape (3, 3) or be a Rodrigues vector (3,); got {R.shape}")
         if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
             raise WiltfitError("R must be a rotation matrix (orthonormal, det +1)")
-        t = _as_vector(np.ravel(t), 3, "t")
+        t = finite_vector(np.ravel(t), "t", 3, "a translation (3,)")
         return cls(jnp.asarray(K), jnp.asarray(R), jnp.asarray(t))
 
     @classmethod

@@ -190,6 +190,32 @@ def check_pixel(p, name: str, shape: tuple[int, int], *, what: str = "image", in
     return a
 
 
+def check_int(value, name: str, lo: int) -> int:
+    """``value`` as an int of at least ``lo`` (a bool is no integer), else a
+    :class:`WiltfitError` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise WiltfitError(f"{name} must be an integer; got {value!r}")
+    if value < lo:
+        raise WiltfitError(f"{name} must be >= {lo}; got {value}")
+    return int(value)
+
+
+def check_number(value, name: str, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False) -> float:
+    """``value`` as a finite float in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``; either bound
+    may be ``None``), else a :class:`WiltfitError` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise WiltfitError(f"{name} must be a number; got {value!r}")
+    v = float(value)
+    if not np.isfinite(v):
+        raise WiltfitError(f"{name} must be finite; got {v}")
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        op = ">" if lo_open else ">="
+        raise WiltfitError(f"{name} must be {op} {lo}; got {v}")
+    if hi is not None and v > hi:
+        raise WiltfitError(f"{name} must be <= {hi}; got {v}")
+    return v
+
+
 def check_positive(x, name: str, unit: str = "") -> float:
     """``x`` as a positive finite float, else a :class:`WiltfitError` naming ``name`` (and the
     ``unit`` it is in, e.g. ``"cm"``)."""

@@ -21,7 +21,7 @@ import numpy as np
 from jaxtyping import Float, Int, UInt8
 
 from ._errors import WiltfitError
-from .images import load_image
+from .images import check_positive, load_image
 
 __all__ = [
     "MarkerScale",
@@ -44,12 +44,6 @@ def _dictionary(name: str):
             f"dictionary must name an OpenCV ArUco dictionary such as 'DICT_4X4_50'; got {name!r}"
         )
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
-
-
-def _check_length(x, name: str = "marker_length_cm") -> float:
-    from .images import check_positive
-
-    return check_positive(x, name, "cm")
 
 
 @dataclass(frozen=True, eq=False)
@@ -249,7 +243,7 @@ def detect_aruco_scale(
     WiltfitError
         Bad image, length or dictionary; no marker found.
     """
-    L = _check_length(marker_length_cm)
+    L = check_positive(marker_length_cm, "marker_length_cm", "cm")
     corners, ids = detect_markers(image, dictionary=dictionary, marker_id=marker_id)
     meas = []
     for q in corners:
@@ -335,7 +329,7 @@ def estimate_camera(
     """
     import cv2
 
-    L = _check_length(marker_length_cm)
+    L = check_positive(marker_length_cm, "marker_length_cm", "cm")
     img = load_image(image)
     h, w = img.shape[:2]
     corners, ids = detect_markers(img, dictionary=dictionary, marker_id=marker_id)
@@ -428,8 +422,8 @@ def render_marker_image(
     """
     import cv2
 
-    L = _check_length(marker_length_cm)
-    s = _check_length(px_per_cm, "px_per_cm")
+    L = check_positive(marker_length_cm, "marker_length_cm", "cm")
+    s = check_positive(px_per_cm, "px_per_cm", "px/cm")
     H, W = (int(x) for x in image_size)
     if H < 8 or W < 8:
         raise WiltfitError(f"image_size must be at least 8x8; got {image_size}")

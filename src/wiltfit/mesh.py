@@ -33,7 +33,8 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from ._errors import WiltfitError
-from .outline import Outline, _check_float, _check_int
+from .images import check_int, check_number
+from .outline import Outline
 from .venation import Skeleton
 
 __all__ = ["LeafMesh", "triangulate", "subdivide", "edges_of", "boundary_edges"]
@@ -154,8 +155,8 @@ def triangulate(
     if spacing_cm is None:
         h = 0.0 if skeleton is not None else outline.length / 10.0
     else:
-        h = _check_float("spacing_cm", spacing_cm, 0.0)
-    nref = _check_int("max_refinements", max_refinements, 0)
+        h = check_number(spacing_cm, "spacing_cm", 0.0)
+    nref = check_int(max_refinements, "max_refinements", 0)
 
     scale = float(np.ptp(outline.polygon(), axis=0).max())
     tol = 1e-7 * scale
@@ -272,8 +273,8 @@ def subdivide(
     """
     if not isinstance(mesh, LeafMesh):
         raise WiltfitError(f"mesh must be a LeafMesh; got {type(mesh).__name__}")
-    it = _check_int("iterations", iterations, 0)
-    me = _check_float("min_edge_cm", min_edge_cm, 0.0)
+    it = check_int(iterations, "iterations", 0)
+    me = check_number(min_edge_cm, "min_edge_cm", 0.0)
     v, f = mesh.vertices, mesh.faces
     for _ in range(it):
         v, f, changed = _subdivide_once(v, f, me)

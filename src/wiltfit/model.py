@@ -24,9 +24,10 @@ from jaxtyping import Array, ArrayLike, Float, Int, UInt8
 from ._errors import WiltfitError
 from .binding import MODES, Binding, bind
 from .deform import skin
+from .images import check_int, check_number
 from .kinematics import pose
 from .mesh import LeafMesh, subdivide, triangulate
-from .outline import PRESETS, Outline, _check_float, _check_int, lobe_tips, preset
+from .outline import PRESETS, Outline, lobe_tips, preset
 from .venation import Skeleton, actinodromous, check_inside, pinnate
 
 __all__ = ["LeafModel", "PRESET_MODELS"]
@@ -158,11 +159,11 @@ class LeafModel:
             raise WiltfitError(
                 f"venation must be 'pinnate', 'actinodromous' or a Skeleton; got {venation!r}"
             )
-        it = _check_int("subdivisions", subdivisions, 0)
-        me = _check_float("min_edge_cm", min_edge_cm, 0.0)
+        it = check_int(subdivisions, "subdivisions", 0)
+        me = check_number(min_edge_cm, "min_edge_cm", 0.0)
         if binding not in MODES:
             raise WiltfitError(f"binding must be one of {MODES}; got {binding!r}")
-        h = outline.length / 12.0 if spacing_cm is None else _check_float("spacing_cm", spacing_cm, 0.0)
+        h = outline.length / 12.0 if spacing_cm is None else check_number(spacing_cm, "spacing_cm", 0.0)
         lm = triangulate(outline, sk, spacing_cm=h)
         if it:
             lm = subdivide(lm, it, me)
@@ -205,7 +206,7 @@ class LeafModel:
         """
         if not isinstance(name, str) or name not in PRESET_MODELS:
             raise WiltfitError(f"preset name must be one of {sorted(PRESET_MODELS)}; got {name!r}")
-        L = _check_float("length_cm", length_cm, 0.0, lo_open=True)
+        L = check_number(length_cm, "length_cm", 0.0, lo_open=True)
         kw = {} if width_cm is None else {"width_cm": width_cm}
         outline = preset(name, length_cm=L, **kw)
         spec = PRESET_MODELS[name]

@@ -13,6 +13,7 @@ import numpy as np
 from jaxtyping import Float
 
 from ._errors import WiltfitError
+from .images import check_int, check_number
 
 __all__ = ["Outline", "parametric", "preset", "PRESETS", "lobe_tips"]
 
@@ -224,33 +225,10 @@ class Outline:
     def resampled(self, n_per_side: int) -> "Outline":
         """The same outline with each boundary curve resampled to ``n_per_side`` points evenly
         spaced in arc length (base and tip kept)."""
-        n = _check_int("n_per_side", n_per_side, 3)
+        n = check_int(n_per_side, "n_per_side", 3)
         return Outline(
             _resample(self.left, n), _resample(self.right, n), self.midvein, name=self.name
         )
-
-
-def _check_int(name: str, value, lo: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise WiltfitError(f"{name} must be an integer; got {value!r}")
-    if value < lo:
-        raise WiltfitError(f"{name} must be >= {lo}; got {value}")
-    return int(value)
-
-
-def _check_float(name: str, value, lo: float | None = None, hi: float | None = None,
-                 lo_open: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise WiltfitError(f"{name} must be a number; got {value!r}")
-    v = float(value)
-    if not np.isfinite(v):
-        raise WiltfitError(f"{name} must be finite; got {v}")
-    if lo is not None and (v < lo or (lo_open and v == lo)):
-        op = ">" if lo_open else ">="
-        raise WiltfitError(f"{name} must be {op} {lo}; got {v}")
-    if hi is not None and v > hi:
-        raise WiltfitError(f"{name} must be <= {hi}; got {v}")
-    return v
 
 
 def _dedupe(ring: np.ndarray, tol: float) -> np.ndarray:
@@ -332,20 +310,20 @@ def parametric(
     Outline
         Base at the origin, tip at ``(length_cm, 0)``, left on +Y, cm.
     """
-    L = _check_float("length_cm", length_cm, 0.0, lo_open=True)
-    W = 0.9 * L if width_cm is None else _check_float("width_cm", width_cm, 0.0, lo_open=True)
-    n = _check_int("points_per_side", points_per_side, 5)
-    m = _check_int("midvein_points", midvein_points, 2)
-    c = _check_float("center", center, 0.0, 0.8, lo_open=True)
-    k = _check_int("lobes_per_side", lobes_per_side, 0)
-    depth = _check_float("lobe_depth", lobe_depth, 0.0, 0.9)
-    sharp = _check_float("lobe_sharpness", lobe_sharpness, 0.3, 20.0)
-    spread = _check_float("lobe_spread_deg", lobe_spread_deg, 30.0, 175.0)
+    L = check_number(length_cm, "length_cm", 0.0, lo_open=True)
+    W = 0.9 * L if width_cm is None else check_number(width_cm, "width_cm", 0.0, lo_open=True)
+    n = check_int(points_per_side, "points_per_side", 5)
+    m = check_int(midvein_points, "midvein_points", 2)
+    c = check_number(center, "center", 0.0, 0.8, lo_open=True)
+    k = check_int(lobes_per_side, "lobes_per_side", 0)
+    depth = check_number(lobe_depth, "lobe_depth", 0.0, 0.9)
+    sharp = check_number(lobe_sharpness, "lobe_sharpness", 0.3, 20.0)
+    spread = check_number(lobe_spread_deg, "lobe_spread_deg", 30.0, 175.0)
     if spread == 30.0:
         raise WiltfitError(f"lobe_spread_deg must be > 30; got {spread}")
-    bs = _check_float("basal_sinus", basal_sinus, 0.0, 1.0, lo_open=True)
-    tp = _check_float("tip_pointedness", tip_pointedness, 0.0, 1.0)
-    asym = _check_float("asymmetry", asymmetry, -0.49, 0.49)
+    bs = check_number(basal_sinus, "basal_sinus", 0.0, 1.0, lo_open=True)
+    tp = check_number(tip_pointedness, "tip_pointedness", 0.0, 1.0)
+    asym = check_number(asymmetry, "asymmetry", -0.49, 0.49)
 
     cx = c * L
     theta_spread = np.deg2rad(spread)
@@ -405,7 +383,7 @@ def preset(name: str, *, length_cm: float = 12.0, **overrides) -> Outline:
     (``width_cm``, ``points_per_side``, ...)."""
     if not isinstance(name, str) or name not in PRESETS:
         raise WiltfitError(f"preset name must be one of {sorted(PRESETS)}; got {name!r}")
-    L = _check_float("length_cm", length_cm, 0.0, lo_open=True)
+    L = check_number(length_cm, "length_cm", 0.0, lo_open=True)
     kw = dict(PRESETS[name])
     ratio = kw.pop("width_ratio")
     kw.setdefault("width_cm", ratio * L)

@@ -29,7 +29,7 @@ import numpy as np
 from jaxtyping import Bool, Float, UInt8
 
 from ._errors import WiltfitError
-from .images import check_pixel, finite_vector, load_image
+from .images import check_mask, check_pixel, finite_vector, load_image
 
 __all__ = [
     "segment_leaf",
@@ -552,12 +552,10 @@ def _remove_stem(
     """
     from scipy import ndimage
 
-    from .silhouette import _check_mask
-
-    mask = _check_mask(mask)
+    mask = check_mask(mask, "mask", min_size=2, min_pixels=0, integers=True)
     h, w = mask.shape
     if obstacles is not None:
-        obstacles = _check_mask(obstacles, "obstacles")
+        obstacles = check_mask(obstacles, "obstacles", min_size=2, min_pixels=0, integers=True)
         if obstacles.shape != mask.shape:
             raise WiltfitError(f"obstacles must have the mask's shape {mask.shape}; got {obstacles.shape}")
     if not mask.any():
@@ -979,8 +977,6 @@ def split_stem(mask: Bool[np.ndarray, "H W"], *, max_width_ratio: float = 0.6) -
         Pixel ``(u, v)`` where the stem met the leaf, or None.
     """
     from scipy import ndimage
-
-    from .images import check_mask
 
     m = check_mask(mask, "mask", min_pixels=1)
     H, W = m.shape

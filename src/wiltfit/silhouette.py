@@ -16,13 +16,13 @@ import numpy as np
 from jaxtyping import Bool, Float
 
 from ._errors import WiltfitError
+from .images import check_int, check_mask, check_positive
 
 __all__ = ["Silhouette", "mask_iou"]
 
 
 def _check_mask(mask, name: str = "mask") -> np.ndarray:
-    from .images import check_mask
-
+    """A mask as this module takes one: bool or 0/1 integers, at least 2x2 px, maybe empty."""
     return check_mask(mask, name, min_size=2, min_pixels=0, integers=True)
 
 
@@ -90,10 +90,7 @@ class Silhouette:
         m.setflags(write=False)
         object.__setattr__(self, "mask", m)
         if self.px_per_cm is not None:
-            s = float(self.px_per_cm)
-            if not np.isfinite(s) or s <= 0:
-                raise WiltfitError(f"px_per_cm must be a positive number; got {self.px_per_cm!r}")
-            object.__setattr__(self, "px_per_cm", s)
+            object.__setattr__(self, "px_per_cm", check_positive(self.px_per_cm, "px_per_cm"))
 
     @classmethod
     def from_image(cls, image, *, px_per_cm: float | None = None, **segment_kwargs) -> "Silhouette":
@@ -204,7 +201,7 @@ class Silhouette:
             Spread the points over every outer boundary (a plant in pieces), in proportion to
             their lengths; default only the largest component's boundary.
         """
-        n = _check_count(n, "n")
+        n = check_int(n, "n", 1)
         rings = self.contours[: self.n_outer] if all_outer else self.contours[:1]
         if len(rings) == 1:
             return _resample_closed(rings[0], n)
@@ -225,7 +222,7 @@ class Silhouette:
         rng : numpy.random.Generator or int, optional
             Random source (or a seed); default a fresh unseeded generator.
         """
-        n = _check_count(n, "n")
+        n = check_int(n, "n", 1)
         rng = np.random.default_rng(rng)
         v, u = np.nonzero(self.mask)
         pick = rng.integers(0, u.size, size=n)
@@ -236,11 +233,3 @@ class Silhouette:
         """IoU with another silhouette or mask of the same image size."""
         m = other.mask if isinstance(other, Silhouette) else other
         return mask_iou(self.mask, m)
-
-
-def _check_count(n, name: str) -> int:
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
-        raise WiltfitError(f"{name} must be a positive integer; got {n!r}")
-    if n < 1:
-        raise WiltfitError(f"{name} must be a positive integer; got {n}")
-    return int(n)

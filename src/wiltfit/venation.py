@@ -13,8 +13,9 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from ._errors import WiltfitError
+from .images import check_int, check_number, finite_vector
 from .kinematics import check_tree
-from .outline import Outline, _check_float, _check_int
+from .outline import Outline
 
 __all__ = [
     "Skeleton",
@@ -130,20 +131,6 @@ class VeinSpec:
     path: tuple[tuple[float, float], ...] | None = None
 
 
-def _point(name: str, p) -> np.ndarray:
-    a = np.asarray(p)
-    if a.ndim != 1:
-        raise WiltfitError(f"{name} must be a point (x, y) in cm; got ndim {a.ndim}")
-    if a.shape != (2,):
-        raise WiltfitError(f"{name} must have shape (2,); got {a.shape}")
-    if not np.issubdtype(a.dtype, np.number):
-        raise WiltfitError(f"{name} must hold numbers; got dtype {a.dtype}")
-    a = a.astype(float)
-    if not np.all(np.isfinite(a)):
-        raise WiltfitError(f"{name} must be finite; got {a.tolist()}")
-    return a
-
-
 def _points(name: str, p) -> np.ndarray:
     a = np.asarray(p)
     if a.ndim != 2:
@@ -172,7 +159,7 @@ def joints_along(
     gets a joint at the bend). If the path needs more corners than ``segments`` allows, the
     even spacing is returned.
     """
-    segments = _check_int("segments", segments, 1)
+    segments = check_int(segments, "segments", 1)
     path = _points("path", path)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(path, axis=0), axis=1) > 0])
     path = path[keep]
@@ -290,9 +277,9 @@ def skeleton_from_veins(
             raise WiltfitError(f"veins[{k}] must be a VeinSpec; got {type(spec).__name__}")
         if spec.name in joints_of:
             raise WiltfitError(f"veins[{k}].name {spec.name!r} is used twice")
-        seg = _check_int(f"veins[{k}].segments", spec.segments, 1)
-        start = _point(f"veins[{k}].start", spec.start)
-        end = _point(f"veins[{k}].end", spec.end)
+        seg = check_int(spec.segments, f"veins[{k}].segments", 1)
+        start = finite_vector(spec.start, f"veins[{k}].start", 2, "a point (x, y) in cm")
+        end = finite_vector(spec.end, f"veins[{k}].end", 2, "a point (x, y) in cm")
         if k == 0:
             if spec.parent is not None:
                 raise WiltfitError(f"veins[0].parent must be None (the first vein is the root); got {spec.parent!r}")
@@ -448,15 +435,15 @@ def pinnate(
     """
     if not isinstance(outline, Outline):
         raise WiltfitError(f"outline must be an Outline; got {type(outline).__name__}")
-    nm = _check_int("midvein_segments", midvein_segments, 1)
-    ns = _check_int("secondaries_per_side", secondaries_per_side, 0)
-    nseg = _check_int("secondary_segments", secondary_segments, 1)
-    f0 = _check_float("first", first, 0.0, 1.0)
-    f1 = _check_float("last", last, 0.0, 1.0)
-    ang = _check_float("angle_deg", angle_deg, 0.0, 180.0, lo_open=True)
+    nm = check_int(midvein_segments, "midvein_segments", 1)
+    ns = check_int(secondaries_per_side, "secondaries_per_side", 0)
+    nseg = check_int(secondary_segments, "secondary_segments", 1)
+    f0 = check_number(first, "first", 0.0, 1.0)
+    f1 = check_number(last, "last", 0.0, 1.0)
+    ang = check_number(angle_deg, "angle_deg", 0.0, 180.0, lo_open=True)
     if ang == 180.0:
         raise WiltfitError(f"angle_deg must be < 180; got {ang}")
-    rch = _check_float("reach", reach, 0.0, 1.0, lo_open=True)
+    rch = check_number(reach, "reach", 0.0, 1.0, lo_open=True)
     if rch == 1.0:
         raise WiltfitError(f"reach must be < 1; got {rch}")
     base, tip = outline.base, outline.tip
@@ -534,12 +521,12 @@ def actinodromous(
     """
     if not isinstance(outline, Outline):
         raise WiltfitError(f"outline must be an Outline; got {type(outline).__name__}")
-    npr = _check_int("primaries", primaries, 1)
-    seg = _check_int("segments", segments, 1)
-    spread = _check_float("spread_deg", spread_deg, 0.0, 180.0, lo_open=True)
+    npr = check_int(primaries, "primaries", 1)
+    seg = check_int(segments, "segments", 1)
+    spread = check_number(spread_deg, "spread_deg", 0.0, 180.0, lo_open=True)
     if spread == 180.0:
         raise WiltfitError(f"spread_deg must be < 180; got {spread}")
-    rch = _check_float("reach", reach, 0.0, 1.0, lo_open=True)
+    rch = check_number(reach, "reach", 0.0, 1.0, lo_open=True)
     if rch == 1.0:
         raise WiltfitError(f"reach must be < 1; got {rch}")
     base, tip = outline.base, outline.tip

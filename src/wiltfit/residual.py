@@ -24,25 +24,12 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._errors import WiltfitError
 from .camera import OrthographicCamera, PinholeCamera
+from .silhouette import signed_distance
 
 __all__ = ["ViewTarget", "signed_distance", "silhouette_residual", "sample_sdf", "triangle_distance", "DEFAULTS"]
 
 #: Sizes of a :class:`ViewTarget` (fixed, so that one compiled residual serves every photo).
 DEFAULTS = dict(grid=160, n_boundary=160, n_interior=96)
-
-
-def signed_distance(mask: Bool[np.ndarray, "H W"]) -> Float[np.ndarray, "H W"]:
-    """Signed distance to the silhouette's edge, px: negative inside, positive outside.
-
-    Measured from pixel centres to the boundary half a pixel away, so that it changes sign
-    between an inside and an outside pixel.
-    """
-    import cv2
-
-    m = np.ascontiguousarray(mask, dtype=np.uint8)
-    inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return (np.where(m > 0, 0.5 - inside, outside - 0.5)).astype(float)
 
 
 class ViewTarget(eqx.Module):

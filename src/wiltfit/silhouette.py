@@ -18,7 +18,7 @@ from jaxtyping import Bool, Float
 from ._errors import WiltfitError
 from .images import check_int, check_mask, check_positive
 
-__all__ = ["Silhouette", "mask_iou"]
+__all__ = ["Silhouette", "mask_iou", "signed_distance"]
 
 
 def _check_mask(mask, name: str = "mask") -> np.ndarray:
@@ -34,6 +34,25 @@ def mask_iou(a: Bool[np.ndarray, "H W"], b: Bool[np.ndarray, "H W"]) -> float:
         raise WiltfitError(f"masks must have the same shape; got {a.shape} and {b.shape}")
     union = np.count_nonzero(a | b)
     return 1.0 if union == 0 else np.count_nonzero(a & b) / union
+
+
+def signed_distance(mask: Bool[np.ndarray, "H W"]) -> Float[np.ndarray, "H W"]:
+    """Signed distance to the silhouette's edge, px: negative inside, positive outside.
+
+    Exact Euclidean distances (OpenCV's precise distance transform), measured from pixel centres
+    to the boundary half a pixel away, so that it changes sign between an inside and an outside
+    pixel (±½ at pixels next to the boundary). A mask with no edge in the image (all on, or all
+    off) is -inf (or +inf) everywhere. The one signed distance of wiltfit:
+    :attr:`Silhouette.sdf` and :class:`wiltfit.residual.ViewTarget` both use it.
+    """
+    import cv2
+
+    m = np.ascontiguousarray(_check_mask(mask), dtype=np.uint8)
+    if m.all() or not m.any():
+        return np.full(m.shape, -np.inf if m.any() else np.inf)
+    inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(float)
 
 
 def _ring_area(c: np.ndarray) -> float:
@@ -172,11 +191,7 @@ class Silhouette:
 
     @cached_property
     def sdf(self) -> Float[np.ndarray, "H W"]:
-        from scipy import ndimage
-
-        inside = ndimage.distance_transform_edt(self.mask)
-        outside = ndimage.distance_transform_edt(~self.mask)
-        d = np.where(self.mask, -(inside - 0.5), outside - 0.5)
+        d = signed_distance(self.mask)
         d.setflags(write=False)
         return d
 

@@ -354,8 +354,8 @@ def test_the_command_line_fills_its_persistent_compilation_cache(tmp_path):
     cache = tmp_path / "cache"
     code = (
         "import jax, jax.numpy as jnp\n"
-        "from wiltfit.cli._fit import _enable_cache, cache_dir\n"
-        "_enable_cache()\n"
+        "from wiltfit.cli._fit import enable_cache, cache_dir\n"
+        "enable_cache()\n"
         "assert jax.config.jax_compilation_cache_dir == cache_dir()\n"
         "jax.jit(lambda x: jnp.sin(x) @ x.T)(jnp.ones((64, 64))).block_until_ready()\n"
     )

@@ -242,9 +242,9 @@ class _Avoidance:
 
     def _closure(self, pairs) -> np.ndarray:
         """Joints of these pairs' triangles and all their ancestors (plant-wide mask)."""
-        from .collision import _ancestors
+        from .collision import ancestors
 
-        return _ancestors(self.parent, self.tri_joint[pairs].ravel())
+        return ancestors(self.parent, self.tri_joint[pairs].ravel())
 
     def _remember(self, i, pairs):
         if pairs.shape[0]:
@@ -265,9 +265,7 @@ class _Avoidance:
         out = [np.zeros((0, 2), dtype=np.int64) for _ in poses]
         if not A:
             return out
-        from .collision import _pierce
-
-        hit = _pierce(np.concatenate(A), np.concatenate(B), self.check._margin(self.V[0]))
+        hit = self.check.pierce_triangles(np.concatenate(A), np.concatenate(B), self.V[0])
         owner = np.concatenate(owner)
         for n, (i, _) in enumerate(poses):
             sel = hit[owner == n]

@@ -48,6 +48,7 @@ __all__ = [
     "MeshCheck",
     "CutBack",
     "culprit_joints",
+    "ancestors",
 ]
 
 _EPS = 1e-12
@@ -647,6 +648,12 @@ class MeshCheck:
         A, B = V[self.faces[pairs[:, 0]]], V[self.faces[pairs[:, 1]]]
         return _pierce(A, B, self._margin(V))
 
+    def pierce_triangles(self, A: Float[np.ndarray, "k 3 3"], B: Float[np.ndarray, "k 3 3"],
+                         vertices: Float[np.ndarray, "V 3"]) -> np.ndarray:
+        """Whether triangles ``A[i]`` and ``B[i]`` (cm) pierce each other (exact), with this
+        mesh's rejection margin (measured once, on ``vertices``)."""
+        return _pierce(np.asarray(A, dtype=float), np.asarray(B, dtype=float), self._margin(vertices))
+
     def _margin(self, V: np.ndarray) -> float:
         # relative to the mesh's size, which deformation barely changes: measured once
         if self._size is None:
@@ -686,7 +693,7 @@ def has_self_intersection(vertices: Float[np.ndarray, "V 3"], faces: Int[np.ndar
 # ----------------------------------------------------------------------------- avoidance
 
 
-def _ancestors(parent: np.ndarray, joints: np.ndarray) -> np.ndarray:
+def ancestors(parent: np.ndarray, joints: np.ndarray) -> np.ndarray:
     """``joints`` and every ancestor of them, as a boolean mask."""
     mask = np.zeros(parent.shape[0], dtype=bool)
     for j in np.unique(joints):
@@ -707,7 +714,7 @@ def culprit_joints(
     """The joints to cut back first: those carrying the offending triangles, and their ancestors,
     that move between ``t_safe`` and ``t_target`` (boolean mask over the joints)."""
     joints = np.asarray(vertex_joint)[np.asarray(faces)[np.asarray(hits)].ravel()]
-    return _ancestors(np.asarray(parent), joints) & (np.asarray(t_target) != np.asarray(t_safe))
+    return ancestors(np.asarray(parent), joints) & (np.asarray(t_target) != np.asarray(t_safe))
 
 
 class CutBack:

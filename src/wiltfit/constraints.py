@@ -30,7 +30,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._errors import WiltfitError
-from .kinematics import _as_down, _safe_norm, bone_rotation, check_tree, depth_levels
+from .kinematics import as_down, safe_norm, bone_rotation, check_tree, depth_levels
 
 __all__ = ["apply_constraints", "constrained_pose", "constraint_residuals", "angle_triples",
            "stacked_plans", "pose_with_plan"]
@@ -168,7 +168,7 @@ def constrained_pose(
         raise WiltfitError(f"t must have shape ({n},); got {t.shape}")
     if not jnp.issubdtype(t.dtype, jnp.floating):
         raise WiltfitError(f"t must be floating point; got dtype {t.dtype}")
-    d = _as_down(down).astype(t.dtype)
+    d = as_down(down).astype(t.dtype)
 
     # angle constraint: for each joint, its grandparent if (g, p, i) is a same-vein triple
     grand = np.full(n, -1, dtype=np.int64)
@@ -330,7 +330,7 @@ def _apply_plan(plan: dict, t, d, max_droop, cos_min):
             g = x["grand"]
             has_angle = g >= 0
             a = P[jnp.maximum(g, 0)] - Pp  # bone p->g (the arriving bone, reversed)
-            a_n = _safe_norm(a)
+            a_n = safe_norm(a)
 
         def safe(tc):
             delta = bone_rotation(v, tc, d, fwd)
@@ -343,7 +343,7 @@ def _apply_plan(plan: dict, t, d, max_droop, cos_min):
                 drop = (Pp + b) @ d - base_drop + reach
                 ok = ok & (drop <= max_droop - _MARGIN)
             if cos_min is not None:
-                cos = jnp.sum(a * b, axis=-1) / jnp.maximum(a_n * _safe_norm(b), 1e-300)
+                cos = jnp.sum(a * b, axis=-1) / jnp.maximum(a_n * safe_norm(b), 1e-300)
                 ok = ok & (~has_angle | (cos <= cos_min - _MARGIN))
             return ok
 
@@ -438,7 +438,7 @@ def constraint_residuals(
         raise WiltfitError("softness_cm and softness_deg must be > 0")
     out = []
     if max_droop_cm is not None:
-        d = _as_down(down).astype(P.dtype)
+        d = as_down(down).astype(P.dtype)
         drop = (P[1:] - P[0]) @ d
         out.append(_soft_hinge(drop - max_droop_cm, softness_cm))
     if min_angle_deg is not None:
@@ -446,7 +446,7 @@ def constraint_residuals(
         a = P[tri[:, 0]] - P[tri[:, 1]]
         b = P[tri[:, 2]] - P[tri[:, 1]]
         # atan2 of |a x b| and a.b: finite gradients at 180 degrees, unlike arccos
-        ang = jnp.arctan2(_safe_norm(jnp.cross(a, b)), jnp.sum(a * b, axis=-1))
+        ang = jnp.arctan2(safe_norm(jnp.cross(a, b)), jnp.sum(a * b, axis=-1))
         out.append(_soft_hinge(math.radians(min_angle_deg) - ang, math.radians(softness_deg)))
     if not out:
         return jnp.zeros((0,), dtype=P.dtype)

@@ -21,7 +21,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._errors import WiltfitError
 
-__all__ = ["pose", "bone_rotation", "depth_levels", "check_tree"]
+__all__ = ["pose", "bone_rotation", "depth_levels", "check_tree", "as_down", "safe_norm"]
 
 # Bones within this much of straight "up" (in 1 + cos(angle to down)) blend eq. (1) into a
 # uniform-angle interpolation, so the motion stays continuous where eq. (1) passes through zero
@@ -31,7 +31,7 @@ _UP_BLEND = 1e-3
 _TINY = 1e-12
 
 
-def _safe_norm(x: Float[Array, "... 3"], axis: int = -1) -> Float[Array, "..."]:
+def safe_norm(x: Float[Array, "... 3"], axis: int = -1) -> Float[Array, "..."]:
     """|x| whose gradient is finite (zero) at x = 0."""
     sq = jnp.sum(x * x, axis=axis)
     positive = sq > _TINY
@@ -84,10 +84,10 @@ def bone_rotation(
     forward : (..., 3) float
         Fallback direction to fall toward when ``v`` points straight up.
     """
-    u = v / _safe_norm(v)[..., None]
+    u = v / safe_norm(v)[..., None]
     cos_a = jnp.clip(u @ down, -1.0, 1.0)
     cross = jnp.cross(u, down)  # rotation axis, |cross| = sin(alpha)
-    sin_a = _safe_norm(cross)
+    sin_a = safe_norm(cross)
     alpha = jnp.arctan2(sin_a, cos_a)
 
     q = 1.0 + cos_a  # 0 for a bone straight up
@@ -104,10 +104,10 @@ def bone_rotation(
 
     # Axis: u x down where defined; near vertical, the axis that tips u toward `forward`.
     fb = jnp.cross(forward, down)
-    fb_n = _safe_norm(fb)
+    fb_n = safe_norm(fb)
     # If `forward` itself is vertical, any horizontal axis will do.
     alt = jnp.cross(jnp.where(jnp.abs(down[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0])), down)
-    alt = alt / _safe_norm(alt)
+    alt = alt / safe_norm(alt)
     fb = jnp.where((fb_n > 1e-6)[..., None], fb / jnp.where(fb_n > 1e-6, fb_n, 1.0)[..., None], alt)
     # Off vertical the bone falls the way it already leans; exactly vertical, toward `forward`.
     good = sin_a > 0.0
@@ -148,7 +148,8 @@ def depth_levels(parent: np.ndarray) -> list[np.ndarray]:
     return [np.nonzero(depth == d)[0] for d in range(int(depth.max()) + 1)]
 
 
-def _as_down(down) -> Float[Array, "3"]:
+def as_down(down) -> Float[Array, "3"]:
+    """The unit "down" direction: ``down`` normalised, or -Z when ``None``."""
     if down is None:
         return jnp.array([0.0, 0.0, -1.0])
     d = jnp.asarray(down, dtype=float)
@@ -211,7 +212,7 @@ def pose(
     n = rest.shape[0]
     if t.shape != (n,):
         raise WiltfitError(f"t must have shape ({n},); got {t.shape}")
-    d = _as_down(down).astype(rest.dtype)
+    d = as_down(down).astype(rest.dtype)
 
     try:
         parent_np = np.asarray(parent)

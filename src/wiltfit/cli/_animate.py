@@ -65,11 +65,11 @@ def run(args: argparse.Namespace) -> int:
 
     import jax
 
-    from ._fit import _enable_cache
+    from ._fit import enable_cache
 
     logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # no backend chatter
     jax.config.update("jax_enable_x64", True)
-    _enable_cache()  # the plant's deformation compiles once per machine, not once per run
+    enable_cache()  # the plant's deformation compiles once per machine, not once per run
     from ..animate import wilt, write_frames, write_glb, write_preview
     from ..model import LeafModel
     from ..plant import LeafInstance, Plant, cucumber_plant

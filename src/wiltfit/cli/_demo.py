@@ -88,10 +88,10 @@ def run(args: argparse.Namespace) -> int:
 
     from .._errors import WiltfitError
 
-    from ._fit import _check_out
+    from ._fit import check_out
 
     out = Path(args.out)
-    _check_out(out)
+    check_out(out)
     quiet = bool(getattr(args, "quiet", False))
     steps = ["loading the case", "template from the scan", "compiling and fitting", "writing outputs"]
     bar = tqdm(total=len(steps), desc="wiltfit demo", unit="step", disable=quiet, file=sys.stderr,
@@ -112,10 +112,10 @@ def run(args: argparse.Namespace) -> int:
 
     jax.config.update("jax_enable_x64", True)
     logging.getLogger("jax").setLevel(logging.WARNING)
-    from ._fit import _enable_cache, write_outputs
+    from ._fit import enable_cache, write_outputs
 
     if not args.no_cache:
-        _enable_cache()
+        enable_cache()
     from ..fit import fit_photo
     from ..model import LeafModel
     from ..segmentation import segment_leaf

@@ -95,12 +95,6 @@ def _pixel(text: str | None, name: str):
     return (u, v)
 
 
-def _positive(x, name: str) -> float:
-    from ..images import check_positive
-
-    return check_positive(x, name)
-
-
 def cache_dir() -> str:
     """Folder of the persistent JAX compilation cache used by the command line."""
     env = os.environ.get("WILTFIT_CACHE_DIR")
@@ -110,7 +104,7 @@ def cache_dir() -> str:
     return os.path.join(base, "wiltfit", "jax")
 
 
-def _enable_cache() -> None:
+def enable_cache() -> None:
     import jax
 
     path = cache_dir()
@@ -125,7 +119,7 @@ def _enable_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def _check_out(out, allowed=OUTPUTS) -> None:
+def check_out(out, allowed=OUTPUTS) -> None:
     from pathlib import Path
 
     from .._errors import WiltfitError
@@ -196,25 +190,26 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .._errors import WiltfitError
+    from ..images import check_positive
 
     # ---- cheap checks first: a mistake costs no JAX start-up
     if (args.template is None) == (args.leaf is None):
         raise WiltfitError("give either --template SCAN (with --template-px-per-cm) or --leaf PRESET (with --length-cm)")
     if args.template is not None:
-        tpx = _positive(args.template_px_per_cm, "--template-px-per-cm")
+        tpx = check_positive(args.template_px_per_cm, "--template-px-per-cm")
         tbase = _pixel(args.template_base, "--template-base")
         ttip = _pixel(args.template_tip, "--template-tip")
         if args.length_cm is not None:
             raise WiltfitError("--length-cm goes with --leaf; a scan's length comes from --template-px-per-cm")
     else:
-        length = _positive(args.length_cm, "--length-cm")
+        length = check_positive(args.length_cm, "--length-cm")
         if args.template_px_per_cm is not None or args.template_base or args.template_tip:
             raise WiltfitError("--template-px-per-cm/--template-base/--template-tip go with --template, not --leaf")
-    px = _positive(args.px_per_cm, "--px-per-cm")
+    px = check_positive(args.px_per_cm, "--px-per-cm")
     base = _pixel(args.base, "--base")
     paths = [Path(p) for p in args.photo]
     names = _batch_names(paths) if len(paths) > 1 else None
-    _check_out(args.out, OUTPUTS if names is None else {*names, "traits.csv"})
+    check_out(args.out, OUTPUTS if names is None else {*names, "traits.csv"})
 
     from ..images import load_image
 
@@ -236,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
     jax.config.update("jax_enable_x64", True)
     logging.getLogger("jax").setLevel(logging.WARNING)
     if not args.no_cache:
-        _enable_cache()
+        enable_cache()
 
     from ..fit import fit_photo
     from ..model import LeafModel

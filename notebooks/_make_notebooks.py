@@ -98,8 +98,16 @@ NOTEBOOKS["02_fit_synthetic"] = [
     new_markdown_cell(
         "# 02 · Fitting synthetic photos with known truth\n\n"
         "`wiltfit.synth` renders photo-like side views of a cucumber leaf wilted with a known per-joint "
-        "`t` and pose. We fit each photo's silhouette from a flat start — the solver never sees the "
-        "truth — and compare the fitted midvein and traits with the truth."
+        "`t` and pose. We fit each photo's silhouette and compare the fitted midvein and traits with the "
+        "truth.\n\n"
+        "**What the fit is given here, besides the silhouette:** the true template (`cases[0].model`, the "
+        "very leaf model that rendered the photos, wilted by the same eq. (1) the fit uses), the true base "
+        "pixel (`base=c.base_px`, which the fit treats as a hint it stays near), the true scale "
+        "(`px_per_cm`), and noise-free masks (`c.mask`, the renderer's own silhouette). The "
+        "per-joint `t` and the pose are not given: they start from guesses made from the silhouette. So "
+        "this notebook shows what the fit does when the model is right; it does not measure its accuracy "
+        "on leaves it did not draw. For that, with the template rebuilt from a scan and the base "
+        "estimated, see the README (\"What to expect from a fit\") and `benchmarks/fit_independent.py`."
     ),
     new_code_cell(SETUP + "import jax\njax.config.update('jax_enable_x64', True)\nfrom wiltfit import synth\n"),
     new_code_cell(
@@ -195,7 +203,10 @@ NOTEBOOKS["04_time_series"] = [
         "# 04 · A wilting leaf over time\n\n"
         "A time series of one leaf, photographed from the side as it wilts. Each frame is fitted "
         "starting from the previous frame's fit (warm start) with a pull toward it (temporal "
-        "smoothness); the traits are then plotted against time."
+        "smoothness); the traits are then plotted against time.\n\n"
+        "As in notebook 02, the fit is given the true template (`frames[0].model`, the model that "
+        "rendered the frames), the true base pixel of each frame (`base=c.base_px`), the true scale and "
+        "the renderer's noise-free masks; only the wilting and the pose are fitted."
     ),
     new_code_cell(SETUP + "import jax\njax.config.update('jax_enable_x64', True)\nfrom wiltfit import synth\n"),
     new_code_cell(

@@ -1,10 +1,15 @@
-"""Loading photographs and scans as RGB arrays.
+"""Loading photographs and scans as RGB arrays, and the argument checks every module shares.
 
 Everything downstream takes images as ``(H, W, 3)`` uint8 **RGB** arrays with pixel
 ``(u, v) = (column, row)``, v growing downward. :func:`load_image` is the one door in: it reads a
 file (any format Pillow knows), applies the EXIF orientation, converts to RGB, and rejects what is
 not a usable image (not an image, truncated, too small, or a header claiming so many pixels that
 decoding would exhaust memory) with a :class:`~wiltfit.WiltfitError` naming the file.
+
+The checks of user input that more than one module makes live here, once: :func:`check_mask`
+(a silhouette), :func:`check_pixel`, :func:`finite_vector`, :func:`check_positive`,
+:func:`check_int` and :func:`check_number`. Each raises a :class:`~wiltfit.WiltfitError` that
+names the parameter and what it got.
 """
 
 from __future__ import annotations

@@ -7,7 +7,10 @@ share one compiled solver, so only the first leaf of a bucket compiles.
     python benchmarks/bench_fit.py [--seeds 0-5] [--size 960x720] [--px-per-cm 40]
 
 Prints per leaf: the template's size bucket, whether it compiled, and the fit's seconds; then
-the median seconds per leaf over the leaves that did not compile.
+the median seconds per leaf over the leaves that did not compile. The fit runs through the
+public :func:`wiltfit.fit.fit_views`; the bucket is read from ``wiltfit.fit._template.Layout``
+(internal: the padded sizes decide which leaves share a compiled solver). SciPy's
+``least_squares`` in the same stages is ``bench_fit_scipy.py``.
 """
 
 from __future__ import annotations

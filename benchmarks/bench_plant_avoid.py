@@ -24,6 +24,13 @@ the line ``calibration`` says how fast NumPy ran meanwhile).
 End to end, the command itself is run as a subprocess (``python -m wiltfit``), for this checkout
 and, with ``--old-command``, for main's ``src`` exported with ``git archive`` (two minutes or so).
 
+Internal API used, and why: :func:`wiltfit.animate.wilt` runs every stage in one call, so to time
+them apart this benchmark calls the pieces ``wilt`` calls, in the same order:
+``animate._Poses`` (posing and skinning in chunks of one compiled shape),
+``animate._avoid_self_intersection`` (the avoidance loop), ``animate._keyframes`` and
+``animate._render`` (the GIF's frames and their renderer). The end-to-end figures come from the
+command itself.
+
 Run: ``.venv/bin/python benchmarks/bench_plant_avoid.py [--old-command] [--skip-old] [--runs N]``
 """
 

@@ -13,6 +13,10 @@ and prints their ratios, with and without wiltfit's compile time, next to the pa
 (about 2 minutes for 300 frames on a 2.8 GHz Pentium D, rendering and self-intersection included
 — a different machine and a larger job; see bench_plant_avoid.py for the whole of it).
 
+Internal API used, and why: ``wiltfit.animate._Poses``, the posing-and-skinning stage of
+:func:`wiltfit.animate.wilt` alone (``wilt`` itself would add self-intersection avoidance, which
+the NumPy side does not do).
+
 Run: ``.venv/bin/python benchmarks/bench_plant_wilt.py``
 """
 

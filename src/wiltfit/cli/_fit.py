@@ -140,20 +140,6 @@ def check_out(out, allowed=OUTPUTS) -> None:
         raise WiltfitError(f"cannot write into {parent} (for --out {d})")
 
 
-def _finite(x):
-    """JSON-safe copy: non-finite floats (e.g. the standard error of an unidentified
-    parameter) become null."""
-    import math
-
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def _target_mask(res, photo, base, view):
     """The silhouette the fit saw, for the overlay."""
     return res.target_masks[0]
@@ -168,10 +154,11 @@ def write_outputs(out, res, photo, summary: dict, *, target_mask, extra: dict | 
     import json
     from .. import _atomic
     from ..export import save_mesh
+    from ..fit._result import json_safe
     from ..overlay import plot_fit_overlay
 
     with _atomic.folder(out) as tmp:
-        (tmp / "fit.json").write_text(json.dumps(_finite(summary), indent=1, allow_nan=False) + "\n")
+        (tmp / "fit.json").write_text(json.dumps(json_safe(summary), indent=1, allow_nan=False) + "\n")
         fitted = res.masks[0] if getattr(res, "masks", None) else None
         traits = res.traits
         title = (

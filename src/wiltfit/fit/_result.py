@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from jaxtyping import Float
 
-__all__ = ["FitResult", "render_mask", "iou", "fit_quality", "MAX_BOUNDARY_RATIO", "MAX_BOUNDARY_LENGTH", "MIN_BOUNDARY_PX"]
+__all__ = ["FitResult", "render_mask", "iou", "fit_quality", "json_safe", "MAX_BOUNDARY_RATIO", "MAX_BOUNDARY_LENGTH", "MIN_BOUNDARY_PX"]
 
 #: A fit converges when the 90th percentile of the two-sided outline distance (px) is at most
 #: this fraction of the silhouette's mean thickness, or ``MIN_BOUNDARY_PX``, whichever is more,
@@ -178,7 +178,7 @@ class FitResult:
     def as_dict(self) -> dict:
         """JSON-ready summary: plain floats and lists, ``None`` for what is unknown (NaN)."""
         traits = self.traits.as_dict() if self.traits is not None else None
-        return _jsonable(
+        return json_safe(
             {
                 "traits": traits,
                 "iou": self.iou,
@@ -198,11 +198,13 @@ class FitResult:
         )
 
 
-def _jsonable(d):
+def json_safe(d):
+    """A JSON-ready copy of ``d`` (dicts, lists, arrays, numbers, strings): plain floats and
+    ints, ``None`` for NaN and infinities (an unknown standard error is null, not 0)."""
     if isinstance(d, dict):
-        return {k: _jsonable(v) for k, v in d.items()}
+        return {k: json_safe(v) for k, v in d.items()}
     if isinstance(d, (list, tuple, np.ndarray)):
-        return [_jsonable(v) for v in d]
+        return [json_safe(v) for v in d]
     if isinstance(d, (bool, np.bool_)):
         return bool(d)
     if isinstance(d, (str, type(None))):

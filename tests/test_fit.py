@@ -1,10 +1,12 @@
 """Fitting synthetic photos: properties of the fit (t in range, derivatives, bad photos, the
-side-vein restart, batches and series), and accuracy on eq. (1) cases with nothing from the truth.
+side-vein restart, batches and series), and accuracy on eq. (1) cases.
 
-The property fixtures fit the model that rendered the photo (what these tests are about is the
-fit's machinery, not its accuracy). The accuracy test builds its template from the rendered flat
-scan, with automatic base and tip, and the base pixel is never given. Accuracy on leaves wilted by
-another law, drawn by an independent generator, is in ``test_fit_independent.py``.
+The property fixtures fit the model that rendered the photo, and some give the true base pixel
+(what these tests are about is the fit's machinery, not its accuracy). The accuracy test builds
+its template from the rendered flat scan, with automatic base and tip, and never gives the base
+pixel; it does give the true scale (px/cm) of photo and scan and the renderer's noise-free mask,
+and the leaf is wilted by the fit's own eq. (1). Accuracy on leaves wilted by another law, drawn
+by an independent generator, is in ``test_fit_independent.py``.
 """
 
 import jax.numpy as jnp
@@ -171,7 +173,7 @@ HELD_OUT = [100, 101, 102, 103, 104, 105]
 @pytest.fixture(scope="module")
 def scan_template_fits():
     """eq. (1) cases fitted with a template rebuilt from the rendered flat scan (automatic base
-    and tip) and the base pixel estimated: nothing from the truth reaches the solver."""
+    and tip) and the base pixel estimated; given: the true scales and the noise-free mask."""
     from wiltfit import LeafModel
 
     out = []

@@ -2,9 +2,10 @@
 wilted by an independent generator (``tests/leafgen.py``: its own outlines, mesh, ribbon wilting
 law, rasteriser, textures and stem; it shares no code with wiltfit).
 
-Nothing from the truth reaches the solver: the template is built from the scan with automatic base
-and tip, the photo's base pixel is estimated, the photo is segmented by wiltfit (real scans) or
-given as leafgen's mask (side views, so that these tests measure the fit, not the segmentation).
+What the fit is given is what a user has: the photo and the flat scan with their scales (px/cm);
+the template is built from the scan with automatic base and tip and the photo's base pixel is
+estimated. The photo is segmented by wiltfit (real scans) or given as leafgen's true mask (side
+views, so that these tests measure the fit, not the segmentation).
 The seeds and turns here were fixed before they were first run; the thresholds were fixed then
 too, from the tuning cases in ``benchmarks/fit_independent.py`` (seeds 0-19). The full sweeps, with
 the whole distributions, are in ``benchmarks/``.

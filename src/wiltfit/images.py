@@ -8,7 +8,7 @@ decoding would exhaust memory) with a :class:`~wiltfit.WiltfitError` naming the 
 
 The checks of user input that more than one module makes live here, once: :func:`check_mask`
 (a silhouette), :func:`check_pixel`, :func:`finite_vector`, :func:`check_positive`,
-:func:`check_int` and :func:`check_number`. Each raises a :class:`~wiltfit.WiltfitError` that
+:func:`check_points`, :func:`check_int` and :func:`check_number`. Each raises a :class:`~wiltfit.WiltfitError` that
 names the parameter and what it got.
 """
 
@@ -172,6 +172,25 @@ def finite_vector(p, name: str, n: int, what: str) -> np.ndarray:
     if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
         raise WiltfitError(f"{name} must be {what} of finite numbers; got {p!r}")
     return a.astype(np.float64)
+
+
+def check_points(p, name: str, *, min_count: int = 0, unit: str = "") -> np.ndarray:
+    """``p`` as a float64 ``(k, 2)`` array of finite numbers with ``k >= min_count``, else a
+    :class:`WiltfitError` naming ``name`` (and the ``unit`` of the points, e.g. ``"cm"``).
+    Checked in order: ndim, shape, dtype, values."""
+    what = f"an array of points (k, 2) in {unit}" if unit else "an array of points (k, 2)"
+    a = np.asarray(p)
+    if a.ndim != 2:
+        raise WiltfitError(f"{name} must be {what}; got ndim {a.ndim}")
+    if a.shape[1] != 2 or a.shape[0] < min_count:
+        more = f" with k >= {min_count}" if min_count else ""
+        raise WiltfitError(f"{name} must have shape (k, 2){more}; got {a.shape}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise WiltfitError(f"{name} must hold numbers; got dtype {a.dtype}")
+    a = a.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        raise WiltfitError(f"{name} must be finite")
+    return a
 
 
 def check_pixel(p, name: str, shape: tuple[int, int], *, what: str = "image", index: bool = False) -> np.ndarray:

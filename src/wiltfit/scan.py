@@ -38,7 +38,7 @@ import numpy as np
 from jaxtyping import Bool, Float, UInt8
 
 from ._errors import WiltfitError
-from .images import check_pixel, load_image
+from .images import check_pixel, check_points, load_image
 from .outline import Outline
 
 __all__ = ["ScanTemplate", "template_from_scan", "find_base_tip", "VENATIONS"]
@@ -125,16 +125,9 @@ class ScanTemplate:
 
 
 def _check_points(p, name: str) -> np.ndarray:
+    """Points ``(k, 2)``, or one point ``(2,)`` as ``(1, 2)``."""
     a = np.asarray(p)
-    if a.ndim == 1 and a.shape == (2,):
-        a = a[None]
-    if a.ndim != 2:
-        raise WiltfitError(f"{name} must be an array of points (k, 2); got ndim {a.ndim}")
-    if a.shape[1] != 2:
-        raise WiltfitError(f"{name} must have shape (k, 2); got {a.shape}")
-    if not np.issubdtype(a.dtype, np.number):
-        raise WiltfitError(f"{name} must hold numbers; got dtype {a.dtype}")
-    return a.astype(np.float64)
+    return check_points(a[None] if a.shape == (2,) else a, name)
 
 
 def _check_pixel(p, name: str, h: int, w: int) -> np.ndarray | None:

@@ -13,7 +13,7 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from ._errors import WiltfitError
-from .images import check_int, check_number, finite_vector
+from .images import check_int, check_number, check_points, finite_vector
 from .kinematics import check_tree
 from .outline import Outline
 
@@ -131,20 +131,6 @@ class VeinSpec:
     path: tuple[tuple[float, float], ...] | None = None
 
 
-def _points(name: str, p) -> np.ndarray:
-    a = np.asarray(p)
-    if a.ndim != 2:
-        raise WiltfitError(f"{name} must be an array of points (k, 2) in cm; got ndim {a.ndim}")
-    if a.shape[1] != 2 or a.shape[0] < 1:
-        raise WiltfitError(f"{name} must have shape (k, 2) with k >= 1; got {a.shape}")
-    if not np.issubdtype(a.dtype, np.number):
-        raise WiltfitError(f"{name} must hold numbers; got dtype {a.dtype}")
-    a = a.astype(float)
-    if not np.all(np.isfinite(a)):
-        raise WiltfitError(f"{name} must be finite")
-    return a
-
-
 def joints_along(
     path: Float[np.ndarray, "k 2"], segments: int, blade=None
 ) -> Float[np.ndarray, "n 2"]:
@@ -160,7 +146,7 @@ def joints_along(
     even spacing is returned.
     """
     segments = check_int(segments, "segments", 1)
-    path = _points("path", path)
+    path = check_points(path, "path", min_count=1, unit="cm")
     keep = np.concatenate([[True], np.linalg.norm(np.diff(path, axis=0), axis=1) > 0])
     path = path[keep]
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
@@ -304,7 +290,7 @@ def skeleton_from_veins(
         if spec.path is None:
             points = [start + (end - start) * (s / seg) for s in range(1, seg + 1)]
         else:
-            course = _points(f"veins[{k}].path", spec.path)
+            course = check_points(spec.path, f"veins[{k}].path", min_count=1, unit="cm")
             course = np.vstack([start, course, end])
             points = list(joints_along(course, seg, None if outline is None else outline.shapely())[1:])
         for p in points:

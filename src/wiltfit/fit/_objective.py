@@ -208,8 +208,8 @@ class Solver:
     parameter alike); ``loss(y (B, p), args)`` is the cost of many candidates; ``residual``,
     ``jacobian`` (of one ``y``) and ``world`` are what the stages and the result read.
 
-    The optimistix solvers stop after an accepted step that changes every (column-scaled)
-    parameter by less than ``atol + rtol |y_i|`` and every residual by less than
+    Levenberg–Marquardt (the default) stops after an accepted step that changes every
+    (column-scaled) parameter by less than ``atol + rtol |y_i|`` and every residual by less than
     ``atol + rtol |r_k|`` (optimistix's Cauchy test, max norm), or after ``max_steps`` steps.
 
     A subclass may replace :meth:`solve` alone (same arguments, same returns) and be passed as

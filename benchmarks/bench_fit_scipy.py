@@ -27,7 +27,8 @@ so the first call ("cold") compiles everything the fit compiles — for wiltfit 
 scoring, residual, Jacobian and shape programs; for SciPy the latter four. "Warm" is the same fit
 again, the fastest of ``--repeat`` runs, wiltfit's and SciPy's alternating (on a shared machine
 the load then weighs on both alike). The template, the view and its silhouette are built outside
-the timers; wall-clock seconds.
+the timers; wall-clock seconds. NumPy's BLAS runs on one thread (``OPENBLAS_NUM_THREADS``, see
+below), for both.
 
 Internal API used, and why: :class:`wiltfit.fit._objective.Solver`, the fit's documented hook
 for another solve (a subclass replacing ``solve`` alone, passed as ``fit_views(solver=...)``):
@@ -45,11 +46,18 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# NumPy's BLAS on one thread (set before NumPy loads; an environment variable set by the caller
+# wins). SciPy's trust-region steps are SVDs of the Jacobian, and on a shared 2-core machine
+# OpenBLAS's threads fight XLA's and everything else: a 700x54 SVD took 340 ms with them, 4.5 ms
+# without. wiltfit's own NumPy work (standard errors) runs under the same setting.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
@@ -158,18 +166,19 @@ def main(argv=None):
 
     w, s = methods
     print()
+    print(f"ratio = {s} seconds / {w} seconds (above 1: wiltfit is faster)")
     print(f"| seed | bucket (joints, vertices, faces) | {w} cold s | {s} cold s | ratio | {w} warm s | {s} warm s "
           f"| ratio | cost {w} / {s} px² | droop {w} / {s} / truth ° |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         b = r["bucket"]
         print(f"| {r['seed']} | {b['joints']}, {b['vertices']}, {b['faces']} | {r[w]['cold']:.1f} | {r[s]['cold']:.1f} "
-              f"| {r[s]['cold'] / r[w]['cold']:.1f}× | {r[w]['warm']:.2f} | {r[s]['warm']:.2f} "
-              f"| {r[s]['warm'] / r[w]['warm']:.1f}× | {r[w]['cost']:.4g} / {r[s]['cost']:.4g} "
+              f"| {r[s]['cold'] / r[w]['cold']:.2f} | {r[w]['warm']:.2f} | {r[s]['warm']:.2f} "
+              f"| {r[s]['warm'] / r[w]['warm']:.2f} | {r[w]['cost']:.4g} / {r[s]['cost']:.4g} "
               f"| {r[w]['droop']:.2f} / {r[s]['droop']:.2f} / {r['truth_droop']:.2f} |")
     for k in ("cold", "warm"):
         tw, ts = sum(r[w][k] for r in rows), sum(r[s][k] for r in rows)
-        print(f"total {k}: {w} {tw:.1f} s, {s} {ts:.1f} s, ratio {ts / tw:.1f}x over {len(rows)} leaves")
+        print(f"total {k}: {w} {tw:.1f} s, {s} {ts:.1f} s, ratio {s}/{w} {ts / tw:.2f} over {len(rows)} leaves")
 
 
 if __name__ == "__main__":

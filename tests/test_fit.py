@@ -133,7 +133,7 @@ def test_a_time_series_follows_the_wilting_with_warm_starts():
     assert np.all(np.diff(fit_drop) > 0)  # the leaf droops more and more, and so does the fit
 
 
-def test_a_vmapped_batch_fits_like_one_leaf_at_a_time(side_fits):
+def test_a_batch_fits_each_leaf_as_one_leaf_at_a_time(side_fits):
     from wiltfit.fit import fit_batch
 
     some = side_fits[:3]

@@ -44,7 +44,7 @@ def test_a_real_flat_leaf_seen_from_above_is_found_and_outlined(flat_fits):
         assert fit.iou >= 0.97  # the target
 
 
-@pytest.mark.xfail(reason="not yet met: measured droop 3.4 and -9.2 deg, tip drop 6 and -16 % of the length", strict=False)
+@pytest.mark.xfail(reason="not yet met: measured droop 2.0 and 3.0 deg, tip drop 3.5 and 5.2 % of the length", strict=False)
 def test_a_real_flat_leaf_seen_from_above_comes_back_flat(flat_fits):
     for tpl, fit in flat_fits:
         assert abs(fit.traits.droop_angle_deg) <= 1.0  # the targets
@@ -86,8 +86,8 @@ def test_independent_side_views_give_finite_traits_near_the_truth(side_fits):
     assert conv.sum() >= len(conv) // 2
 
 
-@pytest.mark.xfail(reason="not yet met: measured droop errors 16.9, 0.4, 60.2, 0.3 deg; tip drop 29, 1, 103, 0.3 % of L; "
-                   "the 60 deg fit says it converged", strict=False)
+@pytest.mark.xfail(reason="not yet met: measured droop errors 16.8, 0.9, 5.5, 0.7 deg; tip drop 29, 2, 16, 0.2 % of L; "
+                   "the 16.8 and 5.5 deg fits say they converged", strict=False)
 def test_independent_side_views_meet_the_targets(side_fits):
     droop, drop, conv = _side_errors(side_fits)
     assert np.median(droop) <= 2.0 and np.percentile(droop, 90) <= 5.0

@@ -60,6 +60,21 @@ def test_signed_distance_is_negative_inside_and_matches_the_circle(circle):
     assert np.all(np.abs(d[np.abs(exact) < 0.3]) <= 0.5 + 1e-9)
 
 
+def test_the_silhouette_and_the_residual_share_one_signed_distance(circle):
+    from wiltfit.residual import signed_distance as residual_sdf
+    from wiltfit.silhouette import signed_distance
+
+    assert residual_sdf is signed_distance
+    np.testing.assert_array_equal(circle.sdf, signed_distance(circle.mask))
+
+
+def test_a_mask_without_an_edge_has_a_finite_signed_distance():
+    from wiltfit.silhouette import signed_distance
+
+    full, empty = signed_distance(np.ones((3, 4), bool)), signed_distance(np.zeros((3, 4), bool))
+    assert np.all(np.isfinite(full)) and np.all(full < 0) and np.all(empty > 0)
+
+
 def test_boundary_samples_are_evenly_spaced_on_the_contour(circle):
     pts = circle.boundary_samples(64)
     assert pts.shape == (64, 2)

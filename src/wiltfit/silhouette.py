@@ -42,14 +42,15 @@ def signed_distance(mask: Bool[np.ndarray, "H W"]) -> Float[np.ndarray, "H W"]:
     Exact Euclidean distances (OpenCV's precise distance transform), measured from pixel centres
     to the boundary half a pixel away, so that it changes sign between an inside and an outside
     pixel (±½ at pixels next to the boundary). A mask with no edge in the image (all on, or all
-    off) is -inf (or +inf) everywhere. The one signed distance of wiltfit:
+    off) gets minus (plus) the image's diagonal everywhere, a finite stand-in for an edge
+    somewhere beyond the image. The one signed distance of wiltfit:
     :attr:`Silhouette.sdf` and :class:`wiltfit.residual.ViewTarget` both use it.
     """
     import cv2
 
     m = np.ascontiguousarray(_check_mask(mask), dtype=np.uint8)
     if m.all() or not m.any():
-        return np.full(m.shape, -np.inf if m.any() else np.inf)
+        return np.full(m.shape, float(np.hypot(*m.shape)) * (-1.0 if m.any() else 1.0))
     inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(float)

@@ -87,6 +87,20 @@ def test_a_silhouette_that_is_not_the_leaf_is_not_converged_and_has_finite_trait
     assert all(np.isfinite(v) for k, v in d.items() if k != "vein_droop_deg")
 
 
+def test_a_solver_subclass_is_built_per_step_budget_and_shares_the_compiled_programs():
+    from wiltfit.fit._objective import Solver
+
+    class Other(Solver):
+        def solve(self, y0, args):  # pragma: no cover - never called here
+            raise AssertionError
+
+    a, b = get_solver(Other, 30), get_solver(Other, 60)
+    assert isinstance(a, Other) and a.max_steps == 30 and b.max_steps == 60
+    assert get_solver(Other, 30) is a
+    default = get_solver()
+    assert a.residual is default.residual and a.jacobian is default.jacobian and a.loss is default.loss
+
+
 def test_the_fit_residual_jacobian_equals_finite_differences(side_fits):
     case, fit = side_fits[1]
     sol = get_solver()

@@ -447,6 +447,8 @@ class _Avoidance:
 
 
 def _keyframes(n_frames: int, max_targets: int | None) -> np.ndarray:
+    """Indices of at most ``max_targets`` frames spread evenly from the first to the last (all
+    frames when ``max_targets`` is ``None`` or not fewer)."""
     if max_targets is None or n_frames <= max_targets:
         return np.arange(n_frames)
     return np.unique(np.round(np.linspace(0, n_frames - 1, max_targets)).astype(np.int64))

@@ -257,7 +257,7 @@ def test_a_changed_row_is_fitted_again_and_the_others_are_not(stubbed, tmp_path)
     assert len(stubbed.calls) == 4
     df = fit_manifest(stubbed.manifest, out, progress=False, retry_errors=True)
     assert len(stubbed.calls) == 5 and df.loc[3, "status"] == "fitted"
-    assert sorted(p.name for p in out.iterdir()) == ["a", "b", "c", "gone", "traits.csv"]
+    assert sorted(p.name for p in out.iterdir()) == ["a", "b", "c", "gone", "report.html", "report_files", "traits.csv"]
 
 
 def test_without_out_the_table_comes_back_and_nothing_is_written(stubbed, tmp_path):
@@ -367,7 +367,7 @@ def test_a_killed_batch_resumes_without_fitting_a_row_twice(leaf, tmp_path, cach
     assert len(later) == len(names) - len(done)
     assert len({rec["worker"] for rec in later.values()}) == 1 and str(first.pid) not in {r["worker"].rsplit(":", 1)[1] for r in later.values()}
     assert _hidden(out) == []  # what the killed run left half-written is gone
-    assert sorted(p.name for p in out.iterdir()) == sorted(names + ["traits.csv"])
+    assert sorted(p.name for p in out.iterdir()) == sorted(names + ["report.html", "report_files", "traits.csv"])
 
 
 # ----------------------------------------------------------------------------- Dask

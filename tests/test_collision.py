@@ -7,8 +7,7 @@ import pytest
 import wiltfit
 from wiltfit import WiltfitError
 from wiltfit.animate import wilt
-from wiltfit.collision import (CutBack, MeshCheck, avoid_self_intersection, culprit_joints,
-                               self_intersections)
+from wiltfit.collision import (CutBack, MeshCheck, avoid_self_intersection, self_intersections)
 from wiltfit.deform import skin
 from wiltfit.plant import Plant, cucumber_plant, strip_leaf
 from wiltfit.schedule import plant_schedule

@@ -1,10 +1,12 @@
 """Fitting synthetic photos: properties of the fit (t in range, derivatives, bad photos, the
-side-vein restart, batches and series), and accuracy on eq. (1) cases with nothing from the truth.
+side-vein restart, batches and series), and accuracy on eq. (1) cases.
 
-The property fixtures fit the model that rendered the photo (what these tests are about is the
-fit's machinery, not its accuracy). The accuracy test builds its template from the rendered flat
-scan, with automatic base and tip, and the base pixel is never given. Accuracy on leaves wilted by
-another law, drawn by an independent generator, is in ``test_fit_independent.py``.
+The property fixtures fit the model that rendered the photo, and some give the true base pixel
+(what these tests are about is the fit's machinery, not its accuracy). The accuracy test builds
+its template from the rendered flat scan, with automatic base and tip, and never gives the base
+pixel; it does give the true scale (px/cm) of photo and scan and the renderer's noise-free mask,
+and the leaf is wilted by the fit's own eq. (1). Accuracy on leaves wilted by another law, drawn
+by an independent generator, is in ``test_fit_independent.py``.
 """
 
 import jax.numpy as jnp
@@ -85,6 +87,20 @@ def test_a_silhouette_that_is_not_the_leaf_is_not_converged_and_has_finite_trait
     assert all(np.isfinite(v) for k, v in d.items() if k != "vein_droop_deg")
 
 
+def test_a_solver_subclass_is_built_per_step_budget_and_shares_the_compiled_programs():
+    from wiltfit.fit._objective import Solver
+
+    class Other(Solver):
+        def solve(self, y0, args):  # pragma: no cover - never called here
+            raise AssertionError
+
+    a, b = get_solver(Other, 30), get_solver(Other, 60)
+    assert isinstance(a, Other) and a.max_steps == 30 and b.max_steps == 60
+    assert get_solver(Other, 30) is a
+    default = get_solver()
+    assert a.residual is default.residual and a.jacobian is default.jacobian and a.loss is default.loss
+
+
 def test_the_fit_residual_jacobian_equals_finite_differences(side_fits):
     case, fit = side_fits[1]
     sol = get_solver()
@@ -131,7 +147,7 @@ def test_a_time_series_follows_the_wilting_with_warm_starts():
     assert np.all(np.diff(fit_drop) > 0)  # the leaf droops more and more, and so does the fit
 
 
-def test_a_vmapped_batch_fits_like_one_leaf_at_a_time(side_fits):
+def test_a_batch_fits_each_leaf_as_one_leaf_at_a_time(side_fits):
     from wiltfit.fit import fit_batch
 
     some = side_fits[:3]
@@ -171,7 +187,7 @@ HELD_OUT = [100, 101, 102, 103, 104, 105]
 @pytest.fixture(scope="module")
 def scan_template_fits():
     """eq. (1) cases fitted with a template rebuilt from the rendered flat scan (automatic base
-    and tip) and the base pixel estimated: nothing from the truth reaches the solver."""
+    and tip) and the base pixel estimated; given: the true scales and the noise-free mask."""
     from wiltfit import LeafModel
 
     out = []

@@ -242,9 +242,9 @@ class _Avoidance:
 
     def _closure(self, pairs) -> np.ndarray:
         """Joints of these pairs' triangles and all their ancestors (plant-wide mask)."""
-        from .collision import _ancestors
+        from .collision import ancestors
 
-        return _ancestors(self.parent, self.tri_joint[pairs].ravel())
+        return ancestors(self.parent, self.tri_joint[pairs].ravel())
 
     def _remember(self, i, pairs):
         if pairs.shape[0]:
@@ -265,9 +265,7 @@ class _Avoidance:
         out = [np.zeros((0, 2), dtype=np.int64) for _ in poses]
         if not A:
             return out
-        from .collision import _pierce
-
-        hit = _pierce(np.concatenate(A), np.concatenate(B), self.check._margin(self.V[0]))
+        hit = self.check.pierce_triangles(np.concatenate(A), np.concatenate(B), self.V[0])
         owner = np.concatenate(owner)
         for n, (i, _) in enumerate(poses):
             sel = hit[owner == n]
@@ -304,7 +302,7 @@ class _Avoidance:
         """Per leaf, the culprit joints (plant-wide mask) of requested frame ``k``, or ``None``
         when it does not pierce: exactly :func:`wiltfit.collision.culprit_joints`' of all its
         piercing pairs."""
-        V, t = self.V[k], self.t_used[k]
+        V = self.V[k]
         n = len(self.plant.leaves)
         known = self._pierced([(i, V[self.vsl[i]]) for i in range(n)])
         hits, blamed = [None] * n, [None] * n
@@ -449,6 +447,8 @@ class _Avoidance:
 
 
 def _keyframes(n_frames: int, max_targets: int | None) -> np.ndarray:
+    """Indices of at most ``max_targets`` frames spread evenly from the first to the last (all
+    frames when ``max_targets`` is ``None`` or not fewer)."""
     if max_targets is None or n_frames <= max_targets:
         return np.arange(n_frames)
     return np.unique(np.round(np.linspace(0, n_frames - 1, max_targets)).astype(np.int64))

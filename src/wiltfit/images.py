@@ -1,10 +1,15 @@
-"""Loading photographs and scans as RGB arrays.
+"""Loading photographs and scans as RGB arrays, and the argument checks every module shares.
 
 Everything downstream takes images as ``(H, W, 3)`` uint8 **RGB** arrays with pixel
 ``(u, v) = (column, row)``, v growing downward. :func:`load_image` is the one door in: it reads a
 file (any format Pillow knows), applies the EXIF orientation, converts to RGB, and rejects what is
 not a usable image (not an image, truncated, too small, or a header claiming so many pixels that
 decoding would exhaust memory) with a :class:`~wiltfit.WiltfitError` naming the file.
+
+The checks of user input that more than one module makes live here, once: :func:`check_mask`
+(a silhouette), :func:`check_pixel`, :func:`finite_vector`, :func:`check_positive`,
+:func:`check_points`, :func:`check_int` and :func:`check_number`. Each raises a :class:`~wiltfit.WiltfitError` that
+names the parameter and what it got.
 """
 
 from __future__ import annotations
@@ -169,6 +174,25 @@ def finite_vector(p, name: str, n: int, what: str) -> np.ndarray:
     return a.astype(np.float64)
 
 
+def check_points(p, name: str, *, min_count: int = 0, unit: str = "") -> np.ndarray:
+    """``p`` as a float64 ``(k, 2)`` array of finite numbers with ``k >= min_count``, else a
+    :class:`WiltfitError` naming ``name`` (and the ``unit`` of the points, e.g. ``"cm"``).
+    Checked in order: ndim, shape, dtype, values."""
+    what = f"an array of points (k, 2) in {unit}" if unit else "an array of points (k, 2)"
+    a = np.asarray(p)
+    if a.ndim != 2:
+        raise WiltfitError(f"{name} must be {what}; got ndim {a.ndim}")
+    if a.shape[1] != 2 or a.shape[0] < min_count:
+        more = f" with k >= {min_count}" if min_count else ""
+        raise WiltfitError(f"{name} must have shape (k, 2){more}; got {a.shape}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise WiltfitError(f"{name} must hold numbers; got dtype {a.dtype}")
+    a = a.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        raise WiltfitError(f"{name} must be finite")
+    return a
+
+
 def check_pixel(p, name: str, shape: tuple[int, int], *, what: str = "image", index: bool = False) -> np.ndarray:
     """Validate a pixel ``(u, v)`` = (column, row) in an image of ``shape`` ``(H, W)``.
 
@@ -188,6 +212,32 @@ def check_pixel(p, name: str, shape: tuple[int, int], *, what: str = "image", in
     if not inside:
         raise WiltfitError(f"{name} ({u:g}, {v:g}) lies outside the {w}x{h} {what}")
     return a
+
+
+def check_int(value, name: str, lo: int) -> int:
+    """``value`` as an int of at least ``lo`` (a bool is no integer), else a
+    :class:`WiltfitError` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise WiltfitError(f"{name} must be an integer; got {value!r}")
+    if value < lo:
+        raise WiltfitError(f"{name} must be >= {lo}; got {value}")
+    return int(value)
+
+
+def check_number(value, name: str, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False) -> float:
+    """``value`` as a finite float in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``; either bound
+    may be ``None``), else a :class:`WiltfitError` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise WiltfitError(f"{name} must be a number; got {value!r}")
+    v = float(value)
+    if not np.isfinite(v):
+        raise WiltfitError(f"{name} must be finite; got {v}")
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        op = ">" if lo_open else ">="
+        raise WiltfitError(f"{name} must be {op} {lo}; got {v}")
+    if hi is not None and v > hi:
+        raise WiltfitError(f"{name} must be <= {hi}; got {v}")
+    return v
 
 
 def check_positive(x, name: str, unit: str = "") -> float:

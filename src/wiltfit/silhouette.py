@@ -16,13 +16,13 @@ import numpy as np
 from jaxtyping import Bool, Float
 
 from ._errors import WiltfitError
+from .images import check_int, check_mask, check_positive
 
-__all__ = ["Silhouette", "mask_iou"]
+__all__ = ["Silhouette", "mask_iou", "signed_distance"]
 
 
 def _check_mask(mask, name: str = "mask") -> np.ndarray:
-    from .images import check_mask
-
+    """A mask as this module takes one: bool or 0/1 integers, at least 2x2 px, maybe empty."""
     return check_mask(mask, name, min_size=2, min_pixels=0, integers=True)
 
 
@@ -34,6 +34,26 @@ def mask_iou(a: Bool[np.ndarray, "H W"], b: Bool[np.ndarray, "H W"]) -> float:
         raise WiltfitError(f"masks must have the same shape; got {a.shape} and {b.shape}")
     union = np.count_nonzero(a | b)
     return 1.0 if union == 0 else np.count_nonzero(a & b) / union
+
+
+def signed_distance(mask: Bool[np.ndarray, "H W"]) -> Float[np.ndarray, "H W"]:
+    """Signed distance to the silhouette's edge, px: negative inside, positive outside.
+
+    Exact Euclidean distances (OpenCV's precise distance transform), measured from pixel centres
+    to the boundary half a pixel away, so that it changes sign between an inside and an outside
+    pixel (±½ at pixels next to the boundary). A mask with no edge in the image (all on, or all
+    off) gets minus (plus) the image's diagonal everywhere, a finite stand-in for an edge
+    somewhere beyond the image. The one signed distance of wiltfit:
+    :attr:`Silhouette.sdf` and :class:`wiltfit.residual.ViewTarget` both use it.
+    """
+    import cv2
+
+    m = np.ascontiguousarray(_check_mask(mask), dtype=np.uint8)
+    if m.all() or not m.any():
+        return np.full(m.shape, float(np.hypot(*m.shape)) * (-1.0 if m.any() else 1.0))
+    inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(float)
 
 
 def _ring_area(c: np.ndarray) -> float:
@@ -90,10 +110,7 @@ class Silhouette:
         m.setflags(write=False)
         object.__setattr__(self, "mask", m)
         if self.px_per_cm is not None:
-            s = float(self.px_per_cm)
-            if not np.isfinite(s) or s <= 0:
-                raise WiltfitError(f"px_per_cm must be a positive number; got {self.px_per_cm!r}")
-            object.__setattr__(self, "px_per_cm", s)
+            object.__setattr__(self, "px_per_cm", check_positive(self.px_per_cm, "px_per_cm"))
 
     @classmethod
     def from_image(cls, image, *, px_per_cm: float | None = None, **segment_kwargs) -> "Silhouette":
@@ -175,11 +192,7 @@ class Silhouette:
 
     @cached_property
     def sdf(self) -> Float[np.ndarray, "H W"]:
-        from scipy import ndimage
-
-        inside = ndimage.distance_transform_edt(self.mask)
-        outside = ndimage.distance_transform_edt(~self.mask)
-        d = np.where(self.mask, -(inside - 0.5), outside - 0.5)
+        d = signed_distance(self.mask)
         d.setflags(write=False)
         return d
 
@@ -204,7 +217,7 @@ class Silhouette:
             Spread the points over every outer boundary (a plant in pieces), in proportion to
             their lengths; default only the largest component's boundary.
         """
-        n = _check_count(n, "n")
+        n = check_int(n, "n", 1)
         rings = self.contours[: self.n_outer] if all_outer else self.contours[:1]
         if len(rings) == 1:
             return _resample_closed(rings[0], n)
@@ -225,7 +238,7 @@ class Silhouette:
         rng : numpy.random.Generator or int, optional
             Random source (or a seed); default a fresh unseeded generator.
         """
-        n = _check_count(n, "n")
+        n = check_int(n, "n", 1)
         rng = np.random.default_rng(rng)
         v, u = np.nonzero(self.mask)
         pick = rng.integers(0, u.size, size=n)
@@ -236,11 +249,3 @@ class Silhouette:
         """IoU with another silhouette or mask of the same image size."""
         m = other.mask if isinstance(other, Silhouette) else other
         return mask_iou(self.mask, m)
-
-
-def _check_count(n, name: str) -> int:
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
-        raise WiltfitError(f"{name} must be a positive integer; got {n!r}")
-    if n < 1:
-        raise WiltfitError(f"{name} must be a positive integer; got {n}")
-    return int(n)

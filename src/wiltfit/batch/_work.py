@@ -78,9 +78,9 @@ def _record(row: ManifestRow, status: str, message: str, *, series, run: str, re
 
 
 def _finite(x):
-    from ..cli._fit import _finite as f
+    from ..fit._result import json_safe
 
-    return f(x)
+    return json_safe(x)
 
 
 def _read_record(folder: Path) -> dict | None:

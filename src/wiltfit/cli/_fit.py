@@ -26,7 +26,7 @@ import os
 import sys
 
 from .._cache import cache_dir as cache_dir  # the cache batch workers share
-from .._cache import enable_cache as _enable_cache
+from .._cache import enable_cache as enable_cache
 
 log = logging.getLogger("wiltfit")
 
@@ -98,13 +98,7 @@ def _pixel(text: str | None, name: str):
     return (u, v)
 
 
-def _positive(x, name: str) -> float:
-    from ..images import check_positive
-
-    return check_positive(x, name)
-
-
-def _check_out(out, allowed=OUTPUTS) -> None:
+def check_out(out, allowed=OUTPUTS) -> None:
     from pathlib import Path
 
     from .._errors import WiltfitError
@@ -125,20 +119,6 @@ def _check_out(out, allowed=OUTPUTS) -> None:
         raise WiltfitError(f"cannot write into {parent} (for --out {d})")
 
 
-def _finite(x):
-    """JSON-safe copy: non-finite floats (e.g. the standard error of an unidentified
-    parameter) become null."""
-    import math
-
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def _target_mask(res, photo, base, view):
     """The silhouette the fit saw, for the overlay."""
     return res.target_masks[0]
@@ -153,10 +133,11 @@ def write_outputs(out, res, photo, summary: dict, *, target_mask, extra: dict | 
     import json
     from .. import _atomic
     from ..export import save_mesh
+    from ..fit._result import json_safe
     from ..overlay import plot_fit_overlay
 
     with _atomic.folder(out) as tmp:
-        (tmp / "fit.json").write_text(json.dumps(_finite(summary), indent=1, allow_nan=False) + "\n")
+        (tmp / "fit.json").write_text(json.dumps(json_safe(summary), indent=1, allow_nan=False) + "\n")
         fitted = res.masks[0] if getattr(res, "masks", None) else None
         traits = res.traits
         title = (
@@ -175,25 +156,26 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .._errors import WiltfitError
+    from ..images import check_positive
 
     # ---- cheap checks first: a mistake costs no JAX start-up
     if (args.template is None) == (args.leaf is None):
         raise WiltfitError("give either --template SCAN (with --template-px-per-cm) or --leaf PRESET (with --length-cm)")
     if args.template is not None:
-        tpx = _positive(args.template_px_per_cm, "--template-px-per-cm")
+        tpx = check_positive(args.template_px_per_cm, "--template-px-per-cm")
         tbase = _pixel(args.template_base, "--template-base")
         ttip = _pixel(args.template_tip, "--template-tip")
         if args.length_cm is not None:
             raise WiltfitError("--length-cm goes with --leaf; a scan's length comes from --template-px-per-cm")
     else:
-        length = _positive(args.length_cm, "--length-cm")
+        length = check_positive(args.length_cm, "--length-cm")
         if args.template_px_per_cm is not None or args.template_base or args.template_tip:
             raise WiltfitError("--template-px-per-cm/--template-base/--template-tip go with --template, not --leaf")
-    px = _positive(args.px_per_cm, "--px-per-cm")
+    px = check_positive(args.px_per_cm, "--px-per-cm")
     base = _pixel(args.base, "--base")
     paths = [Path(p) for p in args.photo]
     names = _batch_names(paths) if len(paths) > 1 else None
-    _check_out(args.out, OUTPUTS if names is None else {*names, "traits.csv"})
+    check_out(args.out, OUTPUTS if names is None else {*names, "traits.csv"})
 
     from ..images import load_image
 
@@ -215,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
     jax.config.update("jax_enable_x64", True)
     logging.getLogger("jax").setLevel(logging.WARNING)
     if not args.no_cache:
-        _enable_cache()
+        enable_cache()
 
     from ..fit import fit_photo
     from ..model import LeafModel

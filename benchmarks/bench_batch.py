@@ -132,13 +132,13 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     import wiltfit
-    from wiltfit.fit._fit import _layout
+    from wiltfit.fit._fit import layout_of
 
     compiles = _Compiles()
     work = Path(tempfile.mkdtemp(prefix="bench_batch_"))
     rows = _cases(work, a.n, (W, H))
     manifests = _write_manifests(work, rows)
-    buckets = {tuple(sorted(_layout(_template(r, work), 1).size.items())) for r in rows}
+    buckets = {tuple(sorted(layout_of(_template(r, work), 1).size.items())) for r in rows}
     print(f"{a.n} leaves, {len(buckets)} size buckets, photos {W}x{H} px, in {work}", flush=True)
 
     # ---- the batch (persistent cache off: every compile counted is a real one)

@@ -15,7 +15,7 @@ import pytest
 
 from wiltfit import WiltfitError, synth
 from wiltfit.fit import View, fit_photo
-from wiltfit.fit._fit import _layout, _restart_veins
+from wiltfit.fit._fit import layout_of, _restart_veins
 from wiltfit.fit._objective import STAGES, get_solver, make_args
 from wiltfit.residual import ViewTarget
 
@@ -62,7 +62,7 @@ def test_unknown_standard_errors_are_nan_and_null_in_json(side_fits):
 
 def test_the_side_vein_restart_keeps_the_pose_and_the_midvein(side_fits):
     case, fit = side_fits[0]
-    lay = _layout(case.model, 1)
+    lay = layout_of(case.model, 1)
     y = _restart_veins(lay, fit.params)
     z0, z1 = lay.z_of(fit.params), lay.z_of(y)
     n_pose = lay.coef_start
@@ -104,7 +104,7 @@ def test_a_solver_subclass_is_built_per_step_budget_and_shares_the_compiled_prog
 def test_the_fit_residual_jacobian_equals_finite_differences(side_fits):
     case, fit = side_fits[1]
     sol = get_solver()
-    lay = _layout(case.model, 1)
+    lay = layout_of(case.model, 1)
     view = View.orthographic(case.mask, px_per_cm=case.px_per_cm, base=tuple(case.base_px))
     tg = ViewTarget.from_mask(view.mask, view.camera)
     args = make_args(lay.arrays, [tg], STAGES["joints"], y_ref=np.zeros(lay.n_params), base_known=[True], robust_px=[20.0])

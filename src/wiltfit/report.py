@@ -102,7 +102,7 @@ def _number(text: str, column: str, line: int) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _read_traits(path: str | os.PathLike) -> tuple[list[str], list[_Row]]:
+def read_traits(path: str | os.PathLike) -> tuple[list[str], list[_Row]]:
     """The header and rows of a batch's ``traits.csv``.
 
     Raises
@@ -499,7 +499,7 @@ def write_report(folder: str | os.PathLike, *, thumbnail_width: int = 320) -> Pa
     ------
     WiltfitError
         If ``folder`` is not a folder, holds no ``traits.csv``, or its traits.csv is malformed
-        (see :func:`_read_traits`), or ``thumbnail_width`` is not a positive integer.
+        (see :func:`read_traits`), or ``thumbnail_width`` is not a positive integer.
     """
     if isinstance(thumbnail_width, bool) or not isinstance(thumbnail_width, int):
         raise WiltfitError(f"thumbnail_width must be an integer number of pixels; got {thumbnail_width!r}")
@@ -511,7 +511,7 @@ def write_report(folder: str | os.PathLike, *, thumbnail_width: int = 320) -> Pa
     traits = folder / "traits.csv"
     if not traits.is_file():
         raise WiltfitError(f"{folder} holds no traits.csv; is it a wiltfit batch folder?")
-    header, rows = _read_traits(traits)
+    header, rows = read_traits(traits)
 
     for r in rows:
         if r.status == "error":  # an error row has no outputs (a folder there is left from before)

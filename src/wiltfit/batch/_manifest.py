@@ -161,7 +161,7 @@ def traits_columns(manifest: Manifest) -> list[str]:
     return cols + list(manifest.extra)
 
 
-def _one_line(e: BaseException | str) -> str:
+def one_line(e: BaseException | str) -> str:
     return " ".join(str(e).split())
 
 
@@ -403,7 +403,7 @@ def _parse_row(i, line, cells, base_dir: Path, extra_cells: bool, n_cells: int, 
                 raise WiltfitError("preset is empty")
             spec = TemplateSpec("preset", name, _number(cells, "length_cm", "cm"), cell=name)
     except WiltfitError as e:
-        return replace(row, error=_one_line(e))
+        return replace(row, error=one_line(e))
     return replace(row, photo=photo_path, template=spec, px_per_cm=px, base=base, view=view)
 
 

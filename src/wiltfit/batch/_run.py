@@ -17,7 +17,7 @@ from typing import Any, Iterator
 from .._errors import WiltfitError
 from ._manifest import BASE_COLUMNS, PENDING, TRAITS, TRAITS_CSV, Manifest, read_manifest, traits_columns
 from ._work import (
-    _Options, _Unit, _bucket_of, _fit_chunk, _is_done, _one_line, _read_record, _record, _store, _units,
+    Options, Unit, bucket_of, fit_chunk, is_done, one_line, read_record, make_record, store, units_of,
 )
 
 log = logging.getLogger("wiltfit")
@@ -55,11 +55,11 @@ class _InProcess:
         return False
 
     def buckets(self, specs, cache: bool) -> list:
-        return [_bucket_of(s, cache) for s in specs]
+        return [bucket_of(s, cache) for s in specs]
 
-    def run(self, chunks, opt: _Options, on_rows) -> Iterator[tuple[list, list | BaseException]]:
+    def run(self, chunks, opt: Options, on_rows) -> Iterator[tuple[list, list | BaseException]]:
         for chunk in chunks:
-            yield chunk, _fit_chunk(chunk, opt, on_rows)
+            yield chunk, fit_chunk(chunk, opt, on_rows)
 
 
 class _OnDask:
@@ -98,24 +98,24 @@ class _OnDask:
     def buckets(self, specs, cache: bool) -> list:
         if not specs:
             return []
-        futs = self.client.map(_bucket_of, list(specs), cache=cache, pure=False, retries=RETRIES)
+        futs = self.client.map(bucket_of, list(specs), cache=cache, pure=False, retries=RETRIES)
         self.futures += futs
         out = []
         for f in futs:
             try:
                 out.append(f.result())
             except Exception as e:  # noqa: BLE001 - a lost worker, an import error on a worker
-                out.append(("error", f"on the cluster: {type(e).__name__}: {_one_line(e)}"))
+                out.append(("error", f"on the cluster: {type(e).__name__}: {one_line(e)}"))
         return out
 
-    def run(self, chunks, opt: _Options, on_rows) -> Iterator[tuple[list, list | BaseException]]:
+    def run(self, chunks, opt: Options, on_rows) -> Iterator[tuple[list, list | BaseException]]:
         from distributed import as_completed
 
         if not chunks:
             return
         futs = {}
         for k, chunk in enumerate(chunks):
-            f = self.client.submit(_fit_chunk, chunk, opt, key=f"wiltfit-chunk-{opt.run}-{k}", pure=False, retries=RETRIES)
+            f = self.client.submit(fit_chunk, chunk, opt, key=f"wiltfit-chunk-{opt.run}-{k}", pure=False, retries=RETRIES)
             futs[f.key] = (f, chunk)
         self.futures += [f for f, _ in futs.values()]
         for f in as_completed([f for f, _ in futs.values()]):
@@ -139,7 +139,7 @@ def _executor(workers, threads_per_worker, scheduler, auto=False):
             try:
                 client = Client(scheduler, timeout=CONNECT_TIMEOUT)
             except (OSError, TimeoutError, ValueError) as e:
-                raise WiltfitError(f"cannot reach the Dask scheduler at {scheduler}: {_one_line(e) or type(e).__name__}") from None
+                raise WiltfitError(f"cannot reach the Dask scheduler at {scheduler}: {one_line(e) or type(e).__name__}") from None
             return _OnDask(client, [client])
         if hasattr(scheduler, "scheduler_address"):  # a cluster object: LocalCluster, SLURMCluster, ...
             client = Client(scheduler)
@@ -189,7 +189,7 @@ def _existing(out: Path, m: Manifest) -> dict[str, dict]:
         if p.name.startswith(".") or p.name in (TRAITS_CSV, *REPORT_FILES) or p.resolve() == manifest_file:
             continue
         rid = ids.get(p.name.casefold()) if p.is_dir() else None
-        rec = _read_record(p) if rid is not None else None
+        rec = read_record(p) if rid is not None else None
         if rec is None or rec.get("id") != p.name:
             other.append(p.name)
             continue
@@ -344,13 +344,13 @@ def fit_manifest(
         raise WiltfitError(f"solver must be one of {', '.join(SOLVERS)}; got {solver!r}")
     out_dir = Path(out) if out is not None else None
     on_disk = _existing(out_dir, m) if out_dir is not None else {}
-    opt = _Options(str(out_dir) if out_dir is not None else None, solver, bool(cache), bool(retry_errors), uuid.uuid4().hex[:12])
+    opt = Options(str(out_dir) if out_dir is not None else None, solver, bool(cache), bool(retry_errors), uuid.uuid4().hex[:12])
 
     records: dict[str, dict] = {}
     units = []
-    for u in _units(m):
+    for u in units_of(m):
         folders = [out_dir / r.id if out_dir is not None else None for r in u.rows]
-        if out_dir is not None and all(_is_done(on_disk.get(r.id), r, u.series, opt, f) for r, f in zip(u.rows, folders)):
+        if out_dir is not None and all(is_done(on_disk.get(r.id), r, u.series, opt, f) for r, f in zip(u.rows, folders)):
             records.update({r.id: on_disk[r.id] for r in u.rows})
         else:
             units.append(u)
@@ -359,7 +359,7 @@ def fit_manifest(
         if not r.error:
             continue
         series = m.series_hash.get(r.leaf) if r.leaf else None
-        if _is_done(on_disk.get(r.id), r, series, opt, None):
+        if is_done(on_disk.get(r.id), r, series, opt, None):
             records[r.id] = on_disk[r.id]
         else:
             bad_rows.append((r, series))
@@ -371,7 +371,7 @@ def fit_manifest(
             out_dir.mkdir(exist_ok=True)
             _clean(out_dir, m)
         for r, series in bad_rows:
-            records[r.id] = _store(opt, r, _record(r, "error", r.error, series=series, run=opt.run))
+            records[r.id] = store(opt, r, make_record(r, "error", r.error, series=series, run=opt.run))
         last = [0.0]
 
         def rewrite(force=False):
@@ -390,7 +390,7 @@ def fit_manifest(
                 kind, key = keys[u.rows[0].template]
                 if kind == "error":
                     for r in u.rows:
-                        records[r.id] = _store(opt, r, _record(r, "error", f"template: {key}", series=u.series, run=opt.run))
+                        records[r.id] = store(opt, r, make_record(r, "error", f"template: {key}", series=u.series, run=opt.run))
                     bar.update(len(u.rows))
                 else:
                     todo.append((u, (key, tuple(sorted({r.view for r in u.rows})))))
@@ -400,7 +400,7 @@ def fit_manifest(
                     why = _task_failure(result)
                     for u in chunk:
                         for r in u.rows:
-                            rec = _record(r, "error", why, series=u.series, run=opt.run)
+                            rec = make_record(r, "error", why, series=u.series, run=opt.run)
                             records[r.id] = {**rec, "_unsaved": True}
                 else:
                     for rec in result:
@@ -441,10 +441,10 @@ def _task_failure(e: BaseException) -> str:
     name = type(e).__name__
     if name == "KilledWorker":
         return "every worker that fitted it died (out of memory?); a rerun tries again"
-    return f"its task failed: {name}: {_one_line(e)}; a rerun tries again"
+    return f"its task failed: {name}: {one_line(e)}; a rerun tries again"
 
 
-def _chunks(todo: list, chunk_size: int | None, slots: int) -> list[list[_Unit]]:
+def _chunks(todo: list, chunk_size: int | None, slots: int) -> list[list[Unit]]:
     """Chunks of units of one bucket each, buckets in the order they first appear."""
     by: dict = OrderedDict()
     for u, key in todo:

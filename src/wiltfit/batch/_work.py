@@ -19,13 +19,13 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from .._errors import WiltfitError
-from ._manifest import RECORD, ROW_FILES, STATUSES, TRAITS, Manifest, ManifestRow, TemplateSpec, _one_line
+from ._manifest import RECORD, ROW_FILES, STATUSES, TRAITS, Manifest, ManifestRow, TemplateSpec, one_line
 
 log = logging.getLogger("wiltfit")
 
 
 @dataclass(frozen=True, eq=False)
-class _Unit:
+class Unit:
     """What is fitted together: one row, or one leaf's series (its rows in time order)."""
 
     rows: tuple[ManifestRow, ...]
@@ -36,17 +36,17 @@ class _Unit:
         return min(r.index for r in self.rows)
 
 
-def _units(m: Manifest) -> list[_Unit]:
-    units = [_Unit((r,)) for r in m.rows if not r.error and not r.leaf]
+def units_of(m: Manifest) -> list[Unit]:
+    units = [Unit((r,)) for r in m.rows if not r.error and not r.leaf]
     for leaf, idx in m.series.items():
         if idx:
-            units.append(_Unit(tuple(m.rows[i] for i in idx), m.series_hash[leaf]))
+            units.append(Unit(tuple(m.rows[i] for i in idx), m.series_hash[leaf]))
     units.sort(key=lambda u: u.first)
     return units
 
 
 @dataclass(frozen=True)
-class _Options:
+class Options:
     out: str | None
     solver: str
     cache: bool
@@ -55,7 +55,7 @@ class _Options:
 
 
 # ----------------------------------------------------------------------------- records
-def _record(row: ManifestRow, status: str, message: str, *, series, run: str, res=None, seconds=None) -> dict:
+def make_record(row: ManifestRow, status: str, message: str, *, series, run: str, res=None, seconds=None) -> dict:
     import socket
 
     from .. import __version__
@@ -83,7 +83,7 @@ def _finite(x):
     return json_safe(x)
 
 
-def _read_record(folder: Path) -> dict | None:
+def read_record(folder: Path) -> dict | None:
     try:
         rec = json.loads((folder / RECORD).read_text())
     except (OSError, ValueError):
@@ -91,7 +91,7 @@ def _read_record(folder: Path) -> dict | None:
     return rec if isinstance(rec, dict) else None
 
 
-def _is_done(rec: dict | None, row: ManifestRow, series: str | None, opt: _Options, folder: Path | None) -> bool:
+def is_done(rec: dict | None, row: ManifestRow, series: str | None, opt: Options, folder: Path | None) -> bool:
     """Whether ``rec`` (a row folder's record) is this row's result, so the row is not fitted
     again."""
     if not rec or rec.get("hash") != row.hash or rec.get("series") != series or rec.get("id") != row.id:
@@ -104,7 +104,7 @@ def _is_done(rec: dict | None, row: ManifestRow, series: str | None, opt: _Optio
     return folder is None or all((folder / f).is_file() for f in ROW_FILES)
 
 
-def _store(opt: _Options, row: ManifestRow, rec: dict, write: Callable[[Path], None] | None = None) -> dict:
+def store(opt: Options, row: ManifestRow, rec: dict, write: Callable[[Path], None] | None = None) -> dict:
     """Write ``DIR/<id>/`` atomically: ``row.json`` and, through ``write(tmp)``, the fit's
     files. A failure to write becomes the row's error, not on disk (a rerun fits it again)."""
     if opt.out is None:
@@ -120,11 +120,11 @@ def _store(opt: _Options, row: ManifestRow, rec: dict, write: Callable[[Path], N
         else:
             write(data)
     except Exception as e:  # noqa: BLE001 - the batch goes on
-        on_disk = _read_record(folder)
+        on_disk = read_record(folder)
         if on_disk and on_disk.get("run") == opt.run and on_disk.get("hash") == row.hash:
             return on_disk  # another run of this task (a retry) got there first
         log.debug("writing %s failed", folder, exc_info=True)
-        return {**rec, "status": "error", "message": f"could not write {folder}: {_one_line(e)}", "traits": None, "_unsaved": True}
+        return {**rec, "status": "error", "message": f"could not write {folder}: {one_line(e)}", "traits": None, "_unsaved": True}
     return rec
 
 
@@ -173,7 +173,7 @@ def _template(spec: TemplateSpec):
     return tpl
 
 
-def _bucket_of(spec: TemplateSpec, cache: bool) -> tuple:
+def bucket_of(spec: TemplateSpec, cache: bool) -> tuple:
     """``("ok", key)`` with the template's size bucket (the shapes of its padded arrays: one
     compiled solver per key), or ``("error", why)``."""
     _prepare_process(cache)
@@ -181,18 +181,18 @@ def _bucket_of(spec: TemplateSpec, cache: bool) -> tuple:
         tpl = _template(spec)
         import jax
 
-        from ..fit._fit import _layout
+        from ..fit._fit import layout_of
 
-        lay = _layout(tpl, 1)
+        lay = layout_of(tpl, 1)
         return ("ok", tuple(tuple(int(n) for n in a.shape) for a in jax.tree_util.tree_leaves(lay.arrays)))
     except WiltfitError as e:
-        return ("error", _one_line(e))
+        return ("error", one_line(e))
     except Exception as e:  # noqa: BLE001
         log.debug("template %s failed", spec, exc_info=True)
-        return ("error", f"unexpected {type(e).__name__}: {_one_line(e)}")
+        return ("error", f"unexpected {type(e).__name__}: {one_line(e)}")
 
 
-def _fit_chunk(units: Sequence[_Unit], opt: _Options, on_rows: Callable[[int], None] | None = None) -> list[dict]:
+def fit_chunk(units: Sequence[Unit], opt: Options, on_rows: Callable[[int], None] | None = None) -> list[dict]:
     """Fit a chunk (units of one size bucket) and write each row's folder; the records."""
     _prepare_process(opt.cache)
     out = []
@@ -203,16 +203,16 @@ def _fit_chunk(units: Sequence[_Unit], opt: _Options, on_rows: Callable[[int], N
     return out
 
 
-def _fit_unit(u: _Unit, opt: _Options) -> list[dict]:
+def _fit_unit(u: Unit, opt: Options) -> list[dict]:
     if opt.out is not None:
         folders = [Path(opt.out) / r.id for r in u.rows]
-        recs = [_read_record(f) for f in folders]
-        if all(_is_done(rec, r, u.series, opt, f) for rec, r, f in zip(recs, u.rows, folders)):
+        recs = [read_record(f) for f in folders]
+        if all(is_done(rec, r, u.series, opt, f) for rec, r, f in zip(recs, u.rows, folders)):
             return recs  # done already (this task runs again after its worker died)
     try:
         template = _template(u.rows[0].template)
     except WiltfitError as e:
-        return [_store(opt, r, _record(r, "error", f"template: {_one_line(e)}", series=u.series, run=opt.run)) for r in u.rows]
+        return [store(opt, r, make_record(r, "error", f"template: {one_line(e)}", series=u.series, run=opt.run)) for r in u.rows]
     if u.series is None:
         return [_fit_single(u.rows[0], template, opt)]
     return _fit_frames(u, template, opt)
@@ -220,7 +220,7 @@ def _fit_unit(u: _Unit, opt: _Options) -> list[dict]:
 
 def _unexpected(e: Exception, row: ManifestRow) -> str:
     log.debug("row %s (%s) failed", row.id, row.cell("photo"), exc_info=True)
-    return f"unexpected {type(e).__name__}: {_one_line(e)}"
+    return f"unexpected {type(e).__name__}: {one_line(e)}"
 
 
 def _load_photo(row: ManifestRow):
@@ -233,7 +233,7 @@ def _load_photo(row: ManifestRow):
     return photo
 
 
-def _fit_single(row: ManifestRow, template, opt: _Options) -> dict:
+def _fit_single(row: ManifestRow, template, opt: Options) -> dict:
     import wiltfit.fit
 
     try:
@@ -244,13 +244,13 @@ def _fit_single(row: ManifestRow, template, opt: _Options) -> dict:
         )
         seconds = time.perf_counter() - t0
     except WiltfitError as e:
-        return _store(opt, row, _record(row, "error", _one_line(e), series=None, run=opt.run))
+        return store(opt, row, make_record(row, "error", one_line(e), series=None, run=opt.run))
     except Exception as e:  # noqa: BLE001 - one row's failure does not end the batch
-        return _store(opt, row, _record(row, "error", _unexpected(e, row), series=None, run=opt.run))
+        return store(opt, row, make_record(row, "error", _unexpected(e, row), series=None, run=opt.run))
     return _store_fit(opt, row, res, photo, seconds, None)
 
 
-def _fit_frames(u: _Unit, template, opt: _Options) -> list[dict]:
+def _fit_frames(u: Unit, template, opt: Options) -> list[dict]:
     import wiltfit.fit
 
     from ..fit import photo_view
@@ -262,47 +262,47 @@ def _fit_frames(u: _Unit, template, opt: _Options) -> list[dict]:
             photo = _load_photo(r)
             good.append((r, photo, photo_view(photo, px_per_cm=r.px_per_cm, base=r.base, view=r.view)))
         except WiltfitError as e:
-            recs[r.id] = _store(opt, r, _record(r, "error", _one_line(e), series=u.series, run=opt.run))
+            recs[r.id] = store(opt, r, make_record(r, "error", one_line(e), series=u.series, run=opt.run))
         except Exception as e:  # noqa: BLE001
-            recs[r.id] = _store(opt, r, _record(r, "error", _unexpected(e, r), series=u.series, run=opt.run))
+            recs[r.id] = store(opt, r, make_record(r, "error", _unexpected(e, r), series=u.series, run=opt.run))
     if good:
         t0 = time.perf_counter()
         try:
             results = wiltfit.fit.fit_series([[v] for _, _, v in good], template, solver=opt.solver)
             failure = None
         except WiltfitError as e:
-            failure = _one_line(e)
+            failure = one_line(e)
         except Exception as e:  # noqa: BLE001
             failure = _unexpected(e, good[0][0])
         seconds = (time.perf_counter() - t0) / len(good)  # a series' time, shared among its frames
         for k, (r, photo, _) in enumerate(good):
             if failure is not None:
-                recs[r.id] = _store(opt, r, _record(r, "error", failure, series=u.series, run=opt.run))
+                recs[r.id] = store(opt, r, make_record(r, "error", failure, series=u.series, run=opt.run))
             else:
                 recs[r.id] = _store_fit(opt, r, results[k], photo, seconds, u.series)
     return [recs[r.id] for r in u.rows]
 
 
-def _store_fit(opt: _Options, row: ManifestRow, res, photo, seconds: float, series) -> dict:
+def _store_fit(opt: Options, row: ManifestRow, res, photo, seconds: float, series) -> dict:
     if res.traits is None:
-        rec = _record(row, "error", "the fit produced no finite leaf shape", series=series, run=opt.run, res=res, seconds=seconds)
-        return _store(opt, row, rec)
+        rec = make_record(row, "error", "the fit produced no finite leaf shape", series=series, run=opt.run, res=res, seconds=seconds)
+        return store(opt, row, rec)
     status = "fitted" if res.converged else "not_converged"
-    message = "" if res.converged else _one_line(res.message or res.result)
-    rec = _record(row, status, message, series=series, run=opt.run, res=res, seconds=seconds)
+    message = "" if res.converged else one_line(res.message or res.result)
+    rec = make_record(row, status, message, series=series, run=opt.run, res=res, seconds=seconds)
     if opt.out is None:
         return rec
 
     def write(record_bytes: bytes) -> None:
-        from ..cli._fit import _summary, _target_mask, write_outputs
+        from ..cli._fit import fit_summary, write_outputs
 
-        summary = _summary(res, row.cell("photo"), row.view, row.px_per_cm, row.base, row.template.describe(), seconds)
+        summary = fit_summary(res, row.cell("photo"), row.view, row.px_per_cm, row.base, row.template.describe(), seconds)
         summary.update(id=row.id, manifest_line=row.line, leaf=row.leaf or None, time=row.time or None)
         write_outputs(
             Path(opt.out) / row.id, res, photo, summary,
-            target_mask=_target_mask(res, photo, row.base, row.view), extra={RECORD: record_bytes},
+            extra={RECORD: record_bytes},
         )
 
-    return _store(opt, row, rec, write)
+    return store(opt, row, rec, write)
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._fit import _one_line_error
+from ._fit import one_line_error
 
 log = logging.getLogger("wiltfit")
 
@@ -85,7 +85,7 @@ def register(subparsers) -> None:
         "-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
         help="no progress bar; print only errors",
     )
-    p.error = _one_line_error(p)
+    p.error = one_line_error(p)
     p.set_defaults(func=run)
 
 

@@ -34,7 +34,7 @@ log = logging.getLogger("wiltfit")
 OUTPUTS = ("fit.json", "overlay.png", "leaf.glb")
 
 
-def _one_line_error(parser: argparse.ArgumentParser):
+def one_line_error(parser: argparse.ArgumentParser):
     """argparse's errors as one line on stderr and exit status 2 (no usage block)."""
 
     def error(message: str):
@@ -80,7 +80,7 @@ def register(subparsers) -> None:
         help="optimistix solver (default levenberg-marquardt)",
     )
     p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
-    p.error = _one_line_error(p)
+    p.error = one_line_error(p)
     p.set_defaults(func=run)
 
 
@@ -119,16 +119,12 @@ def check_out(out, allowed=OUTPUTS) -> None:
         raise WiltfitError(f"cannot write into {parent} (for --out {d})")
 
 
-def _target_mask(res, photo, base, view):
-    """The silhouette the fit saw, for the overlay."""
-    return res.target_masks[0]
-
-
-def write_outputs(out, res, photo, summary: dict, *, target_mask, extra: dict | None = None) -> None:
+def write_outputs(out, res, photo, summary: dict, *, target_mask=None, extra: dict | None = None) -> None:
     """Write ``fit.json``, ``overlay.png`` and ``leaf.glb`` for a fit into folder ``out``.
 
     Everything goes into a temporary folder beside ``out`` that replaces ``out`` at the end, so
-    ``out`` is either complete or untouched. ``extra`` maps further file names to bytes.
+    ``out`` is either complete or untouched. ``target_mask`` is the silhouette drawn in the
+    overlay (default: the one the fit saw); ``extra`` maps further file names to bytes.
     """
     import json
     from .. import _atomic
@@ -145,6 +141,8 @@ def write_outputs(out, res, photo, summary: dict, *, target_mask, extra: dict | 
             f"tip drop {traits.tip_drop_cm:.2f} cm   droop {traits.droop_angle_deg:.1f}°   "
             f"projected area {traits.projected_area_cm2:.1f} cm² ({100 * traits.projected_area_ratio:.0f}% of flat)"
         )
+        if target_mask is None:
+            target_mask = res.target_masks[0]
         plot_fit_overlay(photo, target_mask, fitted, mesh3d=res.mesh, path=tmp / "overlay.png", title=title)
         save_mesh(res.mesh, tmp / "leaf.glb")
         for name, data in (extra or {}).items():
@@ -218,9 +216,9 @@ def run(args: argparse.Namespace) -> int:
     if res.traits is None:
         raise WiltfitError("the fit produced no finite leaf shape; nothing written")
 
-    summary = _summary(res, paths[0], args.view, px, base, template_desc, seconds)
+    summary = fit_summary(res, paths[0], args.view, px, base, template_desc, seconds)
     out = Path(args.out)
-    write_outputs(out, res, photo, summary, target_mask=_target_mask(res, photo, base, args.view))
+    write_outputs(out, res, photo, summary)
     traits = res.traits
     if not res.converged:
         # outputs are written (fit.json says converged: false and why); exit status 3
@@ -233,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _summary(res, photo_path, view, px, base, template_desc, seconds) -> dict:
+def fit_summary(res, photo_path, view, px, base, template_desc, seconds) -> dict:
     """fit.json's content: the fit's own summary and how it was made."""
     from .. import __version__
 
@@ -303,9 +301,8 @@ def _run_batch(args, paths, names, photos, template, template_desc, px, base) ->
                 row.update(tip_drop_cm=f"{tr.tip_drop_cm:.4f}", droop_angle_deg=f"{tr.droop_angle_deg:.3f}",
                            projected_area_cm2=f"{tr.projected_area_cm2:.4f}",
                            projected_area_ratio=f"{tr.projected_area_ratio:.4f}")
-                summary = _summary(res, path, args.view, px, base, template_desc, seconds)
-                write_outputs(tmp / name, res, photo, summary,
-                              target_mask=_target_mask(res, photo, base, args.view))
+                summary = fit_summary(res, path, args.view, px, base, template_desc, seconds)
+                write_outputs(tmp / name, res, photo, summary)
             if not ok:
                 log.warning("%s: not converged (%s)", path, row["message"])
             rows.append(row)

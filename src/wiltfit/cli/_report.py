@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._fit import _one_line_error
+from ._fit import one_line_error
 
 log = logging.getLogger("wiltfit")
 
@@ -36,15 +36,16 @@ def register(subparsers) -> None:
         "--thumbnail-width", type=int, default=320, metavar="PX",
         help="width of the overlay thumbnails, px (default 320)",
     )
-    p.error = _one_line_error(p)
+    p.error = one_line_error(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..report import STATUSES, write_report, _read_traits
+    from ..report import STATUSES, read_traits, write_report
 
     out = write_report(args.folder, thumbnail_width=args.thumbnail_width)
-    _, rows = _read_traits(out.parent / "traits.csv")
-    counts = ", ".join(f"{sum(r.status == s for r in rows)} {s.replace('_', ' ')}" for s in STATUSES)
+    _, rows = read_traits(out.parent / "traits.csv")
+    n = {s: sum(r.status == s for r in rows) for s in STATUSES}
+    counts = ", ".join(f"{n[s]} {s.replace('_', ' ')}" for s in STATUSES if s != "pending" or n[s])
     log.info("%s: %d rows (%s)", out, len(rows), counts)
     return 0

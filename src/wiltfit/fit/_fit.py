@@ -126,7 +126,7 @@ def _robust_px(views, template, robust_px: float | None = None) -> list[float]:
 def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     views, template = case.views, case.template
     sol = get_solver(solver, max_steps)
-    lay = _layout(template, len(views))
+    lay = layout_of(template, len(views))
     targets = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf) for v in views]
     robust = _robust_px(views, template, case.robust_px)
     known = [v.base_known for v in views]
@@ -249,7 +249,7 @@ def _restart_veins(lay: Layout, y) -> np.ndarray:
 _LAYOUTS: dict = {}
 
 
-def _layout(template, n_views: int) -> Layout:
+def layout_of(template, n_views: int) -> Layout:
     """The template's :class:`Layout` (built once per template and number of views)."""
     import weakref
 

@@ -52,17 +52,30 @@ def bucket_sizes(n_joints: int, n_vertices: int, n_faces: int, n_coef: int) -> d
     )
 
 
-def _faces_near_vertices(faces: np.ndarray, n_vertices: int, V: int, fill: int, pad: bool) -> np.ndarray:
-    """``(V, m)`` faces around each vertex, filled with face ``fill``; ``m`` padded to a bucket
-    (16 or 32) so that templates share one compiled residual."""
+#: Faces listed around each vertex of a padded template (one shape for every template: a hub
+#: vertex with more keeps its largest; its smaller ones are also around their other corners).
+VALENCE = 16
+
+
+def _faces_near_vertices(
+    faces: np.ndarray, n_vertices: int, V: int, fill: int, pad: bool, vertices: np.ndarray | None = None
+) -> np.ndarray:
+    """``(V, m)`` faces around each vertex, filled with face ``fill``; ``m`` is ``VALENCE`` when
+    padded (the largest faces of a vertex with more, by area when ``vertices`` are given)."""
     around = [[] for _ in range(n_vertices)]
     for fi, f in enumerate(faces):
         for vi in f:
             around[vi].append(fi)
-    M = max(max((len(x) for x in around), default=1), 1)
-    M = _ceil_bucket(M, (16, 32), 16) if pad else M
+    M = VALENCE if pad else max(max((len(x) for x in around), default=1), 1)
+    if vertices is not None and len(faces):
+        a, b, c = (vertices[faces[:, k], :2] for k in range(3))
+        area = 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    else:
+        area = np.zeros(len(faces))
     out = np.full((V, M), fill, dtype=np.int64)
     for v, fs in enumerate(around):
+        if len(fs) > M:
+            fs = sorted(fs, key=lambda fi: -area[fi])[:M]
         out[v, : len(fs)] = fs
     return out
 
@@ -190,7 +203,7 @@ class Layout:
                 r[[a, bb, c]] = [1.0, -2.0, 1.0]
                 rows.append(r)
         R = max(len(rows), 1)
-        R_pad = _ceil_bucket(R, _JOINT_BUCKETS, 128) if pad else R
+        R_pad = max(J, R) if pad else R  # a vein of n joints has n - 2 rows: never more than J
         d2 = np.zeros((R_pad, J))
         if rows:
             d2[: len(rows)] = np.array(rows)
@@ -237,7 +250,7 @@ class Layout:
         cvalid[:n_coef] = True
         # faces around each vertex, padded with the (invalid) placeholder face F - 1: a
         # silhouette sample's nearest triangle is among those of its few nearest vertices
-        vf = _faces_near_vertices(faces, verts.shape[0], V, F - 1 if F > faces.shape[0] else 0, pad)
+        vf = _faces_near_vertices(faces, verts.shape[0], V, F - 1 if F > faces.shape[0] else 0, pad, verts)
         restart = np.arange(J)
         for v in veins[1:]:
             restart[v[1:]] = v[0]

@@ -33,6 +33,7 @@ from .images import check_mask, check_pixel, finite_vector, load_image
 
 __all__ = [
     "segment_leaf",
+    "segment_leaf_with_stem",
     "segment_components",
     "green_index",
     "excess_green",
@@ -903,6 +904,61 @@ def segment_leaf(
     WiltfitError
         Bad image or parameters (each named), or no foreground found at all.
     """
+    return segment_leaf_with_stem(image, method=method, background=background, seed=seed, roi=roi, component=component, grabcut=grabcut, grabcut_iterations=grabcut_iterations, open_radius=open_radius, min_area=min_area, fill_holes=fill_holes, remove_stem=remove_stem)[0]
+
+
+def segment_leaf_with_stem(
+    image,
+    *,
+    method: str = "auto",
+    background=None,
+    seed: Sequence[float] | None = None,
+    roi=None,
+    component: str = "largest",
+    grabcut: bool = False,
+    grabcut_iterations: int = 3,
+    open_radius: int | None = None,
+    min_area: int | float | None = None,
+    fill_holes: bool = True,
+    remove_stem: bool | None = None,
+) -> tuple[Bool[np.ndarray, "H W"], Bool[np.ndarray, "H W"]]:
+    """Masks of the leaf in an image without its stem and with it, from one segmentation (a
+    side view's fit needs the leaf, and where its stem meets it). Parameters are
+    :func:`segment_leaf`'s; returns ``(leaf, leaf_with_stem)`` (the same mask twice for
+    ``component="all"`` or ``remove_stem=False``).
+
+    Details: as :func:`segment_leaf`.
+
+    Parameters
+    ----------
+    image : path or (H, W, 3) uint8
+        RGB image or a file :func:`~wiltfit.images.load_image` reads.
+    method, background, roi, grabcut, open_radius, min_area, fill_holes
+        As in :func:`segment_components`.
+    seed : (u, v), optional
+        A pixel on the leaf of interest (column, row): the component containing it (or, if it
+        falls just off the leaf, the nearest component) is kept. Overrides ``component``.
+    component : {"largest", "all"}
+        Keep the largest component (a single leaf) or every component (a whole plant whose thin
+        stems may break into pieces).
+    grabcut_iterations : int
+        GrabCut iterations when ``grabcut`` is set.
+    remove_stem : bool, optional
+        Cut a stem or petiole off the leaf (:func:`remove_stem`; a thin, long attachment that
+        runs off to the image border or is uniform and blunt; the leaf's own thin tip stays).
+        Default: on for a single leaf (``component="largest"`` or a ``seed``), the silhouette a
+        fit compares a blade with; off for ``component="all"`` (a plant keeps its stems).
+
+    Returns
+    -------
+    (H, W) bool
+        True on the leaf. Backdrop, shadows, pots, carriers and cabinet frames are False.
+
+    Raises
+    ------
+    WiltfitError
+        Bad image or parameters (each named), or no foreground found at all.
+    """
     from scipy import ndimage
 
     if component not in ("largest", "all"):
@@ -940,16 +996,17 @@ def segment_leaf(
             k = lab[iv[r, c], iu[r, c]]
         leaf = lab == k
     elif component == "all":
-        return mask
+        return mask, mask
     else:
         sizes = np.bincount(lab.ravel(), minlength=n + 1)
         sizes[0] = 0
         leaf = lab == int(np.argmax(sizes))
+    whole = leaf
     if remove_stem:
         box = (0, 0, w, h) if roi is None else _check_roi(roi, h, w)
-        obstacles = None if unlike is None else _obstacles(unlike, leaf)
-        leaf = _remove_stem(leaf, box=box, obstacles=obstacles)
-    return leaf
+        obstacles = None if unlike is None else _obstacles(unlike, whole)
+        leaf = _remove_stem(whole, box=box, obstacles=obstacles)
+    return leaf, whole
 
 
 def split_stem(mask: Bool[np.ndarray, "H W"], *, max_width_ratio: float = 0.6) -> tuple[np.ndarray, np.ndarray | None]:

@@ -434,19 +434,21 @@ def fit_views(
     return _fit_case(case, solver, max_steps)
 
 
-def _silhouette_of(photo) -> tuple[np.ndarray, np.ndarray | None]:
-    """(mask, sdf) from an RGB photo, a bool mask or a :class:`wiltfit.silhouette.Silhouette`."""
+def _silhouette_of(photo) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """``(mask, sdf, with_stem)`` from an RGB photo (or its file), a bool mask or a
+    :class:`wiltfit.silhouette.Silhouette`; ``with_stem`` is a photo's leaf with its stem kept
+    (the same segmentation), None for a mask."""
     from ..images import check_mask
 
     if hasattr(photo, "mask") and hasattr(photo, "sdf"):
-        return check_mask(np.asarray(photo.mask), "mask", min_pixels=10), np.asarray(photo.sdf, dtype=float)
+        return check_mask(np.asarray(photo.mask), "mask", min_pixels=10), np.asarray(photo.sdf, dtype=float), None
     a = np.asarray(photo) if not isinstance(photo, (str, bytes)) and not hasattr(photo, "__fspath__") else None
     if a is not None and a.ndim == 2 and a.dtype == bool:
-        return check_mask(a, "mask", min_pixels=10), None
-    from ..segmentation import segment_leaf
+        return check_mask(a, "mask", min_pixels=10), None, None
+    from ..segmentation import segment_leaf_with_stem
 
-    m = segment_leaf(photo)
-    return check_mask(np.asarray(m, dtype=bool), "mask", min_pixels=10), None
+    m, whole = segment_leaf_with_stem(photo)
+    return check_mask(np.asarray(m, dtype=bool), "mask", min_pixels=10), None, whole
 
 
 def fit_photo(
@@ -513,11 +515,11 @@ def photo_view(
         raise WiltfitError(f"view must be 'side' or 'top'; got {view!r}")
     if base is not None:
         base = finite_vector(base, "base", 2, "a pixel (u, v)")
-    mask, sdf = _silhouette_of(photo)
+    mask, sdf, whole = _silhouette_of(photo)
     if view == "top":
         mask, sdf = _without_petiole(mask, photo), None
     else:
-        mask, stem_base = _without_stem(mask, photo)
+        mask, stem_base = _without_stem(mask, whole)
         if stem_base is not None:
             sdf = None
             if base is None:  # where the stem meets the leaf: the base, as a hint
@@ -525,25 +527,21 @@ def photo_view(
     return View.orthographic(mask, px_per_cm=s, view=view, base=base, sdf=sdf)
 
 
-def _without_stem(mask: np.ndarray, photo):
+def _without_stem(mask: np.ndarray, whole: np.ndarray | None):
     """A side view's silhouette without the stem, and where the stem met the leaf (the base).
 
     For a photo, the leaf's silhouette comes without its stem (``segment_leaf`` removes stems);
-    the stem is what the same segmentation keeps when told to keep stems, and the base is where
-    its largest piece touches the leaf. For a bare mask, a stem that runs off the image is split
-    off (:func:`wiltfit.segmentation.split_stem`).
+    the stem is what the same segmentation keeps with the stem (``whole``), and the base is
+    where its largest piece touches the leaf. For a bare mask (``whole`` None), a stem that runs
+    off the image is split off (:func:`wiltfit.segmentation.split_stem`).
     """
     from scipy import ndimage
 
-    from ..segmentation import segment_leaf, split_stem
+    from ..segmentation import split_stem
 
-    a = np.asarray(photo) if not isinstance(photo, (str, bytes)) and not hasattr(photo, "__fspath__") else None
-    if a is None or a.ndim != 3:
+    if whole is None:
         return split_stem(mask)
-    try:
-        full = segment_leaf(a, remove_stem=False)
-    except WiltfitError:
-        return mask, None
+    full = whole
     stem = full & ~mask
     touch = ndimage.binary_dilation(mask, structure=np.ones((3, 3)))
     lab, n = ndimage.label(stem, structure=np.ones((3, 3)))

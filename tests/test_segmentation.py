@@ -7,7 +7,7 @@ from scipy import ndimage
 from conftest import PHOTOS
 from wiltfit import WiltfitError
 from wiltfit.images import load_image
-from wiltfit.segmentation import remove_stem, segment_components, segment_leaf
+from wiltfit.segmentation import remove_stem, segment_components, segment_leaf, segment_leaf_with_stem
 from wiltfit.silhouette import mask_iou
 
 
@@ -305,3 +305,13 @@ def test_stem_removal_is_an_option():
     with pytest.raises(WiltfitError, match="remove_stem"):
         segment_leaf(img, remove_stem="yes")
 
+
+def test_one_segmentation_gives_the_leaf_with_and_without_its_stem():
+    """The fit's side views need both (the stem shows where the base is): one call gives what
+    two calls of segment_leaf give."""
+    rng = np.random.default_rng(7)
+    img, leaf, stem, _ = side_view(rng)
+    cut, whole = segment_leaf_with_stem(img)
+    np.testing.assert_array_equal(cut, segment_leaf(img))
+    np.testing.assert_array_equal(whole, segment_leaf(img, remove_stem=False))
+    assert whole[stem].mean() >= 0.9 and cut[stem].mean() <= 0.1 and not (cut & ~whole).any()

@@ -924,40 +924,18 @@ def segment_leaf_with_stem(
 ) -> tuple[Bool[np.ndarray, "H W"], Bool[np.ndarray, "H W"]]:
     """Masks of the leaf in an image without its stem and with it, from one segmentation (a
     side view's fit needs the leaf, and where its stem meets it). Parameters are
-    :func:`segment_leaf`'s; returns ``(leaf, leaf_with_stem)`` (the same mask twice for
-    ``component="all"`` or ``remove_stem=False``).
-
-    Details: as :func:`segment_leaf`.
-
-    Parameters
-    ----------
-    image : path or (H, W, 3) uint8
-        RGB image or a file :func:`~wiltfit.images.load_image` reads.
-    method, background, roi, grabcut, open_radius, min_area, fill_holes
-        As in :func:`segment_components`.
-    seed : (u, v), optional
-        A pixel on the leaf of interest (column, row): the component containing it (or, if it
-        falls just off the leaf, the nearest component) is kept. Overrides ``component``.
-    component : {"largest", "all"}
-        Keep the largest component (a single leaf) or every component (a whole plant whose thin
-        stems may break into pieces).
-    grabcut_iterations : int
-        GrabCut iterations when ``grabcut`` is set.
-    remove_stem : bool, optional
-        Cut a stem or petiole off the leaf (:func:`remove_stem`; a thin, long attachment that
-        runs off to the image border or is uniform and blunt; the leaf's own thin tip stays).
-        Default: on for a single leaf (``component="largest"`` or a ``seed``), the silhouette a
-        fit compares a blade with; off for ``component="all"`` (a plant keeps its stems).
+    :func:`segment_leaf`'s (the same mask comes twice for ``component="all"`` or
+    ``remove_stem=False``).
 
     Returns
     -------
-    (H, W) bool
-        True on the leaf. Backdrop, shadows, pots, carriers and cabinet frames are False.
+    leaf, leaf_with_stem : (H, W) bool
+        True on the leaf, and on the leaf with its stem kept.
 
     Raises
     ------
     WiltfitError
-        Bad image or parameters (each named), or no foreground found at all.
+        As :func:`segment_leaf`.
     """
     from scipy import ndimage
 

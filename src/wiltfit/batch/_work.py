@@ -294,7 +294,7 @@ def _store_fit(opt: Options, row: ManifestRow, res, photo, seconds: float, serie
         return rec
 
     def write(record_bytes: bytes) -> None:
-        from ..cli._fit import fit_summary, write_outputs
+        from ..outputs import fit_summary, write_outputs
 
         summary = fit_summary(res, row.cell("photo"), row.view, row.px_per_cm, row.base, row.template.describe(), seconds)
         summary.update(id=row.id, manifest_line=row.line, leaf=row.leaf or None, time=row.time or None)

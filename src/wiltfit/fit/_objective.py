@@ -36,6 +36,7 @@ from ..camera import gravity_in_leaf, leaf_rotation
 from ..deform import skin
 from ..kinematics import pose
 from ..residual import silhouette_residual
+from ._export import Persistent
 from ._template import N_POSE, OFFSET_PX, TemplateArrays
 
 __all__ = ["Stage", "FitArgs", "residual", "world_vertices", "Solver", "get_solver", "make_args", "STAGES", "OUTCOMES"]
@@ -194,7 +195,7 @@ def _residual_unscaled(y, args):
 
 # Compiled once for every Solver: they do not depend on the solver setting.
 # a batch of starts of one leaf: the starts are batched, the args shared
-_LOSS = jax.jit(jax.vmap(_loss, in_axes=(0, None)))
+_LOSS = Persistent(jax.jit(jax.vmap(_loss, in_axes=(0, None))), "loss")
 _RESIDUAL = jax.jit(_residual_unscaled)
 _JACOBIAN = jax.jit(jax.jacfwd(_residual_unscaled))
 _WORLD = jax.jit(world_vertices, static_argnums=2)
@@ -222,6 +223,7 @@ class Solver:
     def __init__(self, solver="levenberg-marquardt", *, max_steps: int = 60, rtol: float = 1e-4, atol: float = 1e-4):
         from .._errors import WiltfitError
 
+        name = solver if isinstance(solver, str) else None
         if isinstance(solver, str):
             if solver not in _SOLVERS:
                 raise WiltfitError(f"solver must be one of {sorted(_SOLVERS)} or an optimistix solver; got {solver!r}")
@@ -249,6 +251,8 @@ class Solver:
             return y, code, sol.stats["num_steps"], jnp.sum(r * r), r, J_y
 
         self._solve = jax.jit(jax.vmap(solve, in_axes=(0, None)))
+        if name is not None:  # a named setting: kept on disk for later processes
+            self._solve = Persistent(self._solve, f"solve-{name}-{self.max_steps}-{rtol}-{atol}")
         self.loss = _LOSS
         self.residual = _RESIDUAL
         self.jacobian = _JACOBIAN

@@ -25,26 +25,23 @@ log = logging.getLogger("wiltfit")
 SHOW_ROWS = 10
 
 
-def _workers(text: str):
-    if text == "auto":
-        return text
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer or 'auto'; got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer or 'auto'; got {text!r}")
-    return n
-
-
 def _positive_int(text: str) -> int:
     try:
         n = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer; got {text!r}") from None
+        n = 0
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer; got {text!r}")
     return n
+
+
+def _workers(text: str):
+    if text == "auto":
+        return text
+    try:
+        return _positive_int(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer or 'auto'; got {text!r}") from None
 
 
 def register(subparsers) -> None:

@@ -62,12 +62,13 @@ class Persistent:
             return self.fn(*args)
         leaves, treedef = jax.tree_util.tree_flatten(args)
         leaves = [jnp.asarray(x) for x in leaves]
-        sig = repr((self.name, str(treedef), [(x.shape, str(x.dtype)) for x in leaves], _code_version()))
-        key = hashlib.sha256(sig.encode()).hexdigest()[:40]
-        call = self._loaded.get(key)
-        if call is None:
+        shapes = tuple((x.shape, str(x.dtype)) for x in leaves)
+        call = self._loaded.get((folder, treedef, shapes))
+        if call is None:  # the file's name (a hash) only on a process's first call of a kind
+            sig = repr((self.name, str(treedef), shapes, _code_version()))
+            key = hashlib.sha256(sig.encode()).hexdigest()[:40]
             call = self._load(Path(folder) / "wiltfit-export" / f"{key}.bin", treedef, leaves)
-            self._loaded[key] = call
+            self._loaded[(folder, treedef, shapes)] = call
         return call(*leaves)
 
     def _load(self, path: Path, treedef, leaves):

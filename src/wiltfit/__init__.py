@@ -29,6 +29,7 @@ _EXPORTS = {
     "model": ('LeafModel',),
     "outline": ('Outline',),
     "plant": ('LeafInstance', 'Plant', 'cucumber_plant', 'strip_leaf'),
+    "points": ('PointCloud', 'check_cloud', 'points_from_depth', 'read_points', 'select_leaf', 'write_points_ply'),
     "report": ('write_report',),
     "scan": ('ScanTemplate', 'template_from_scan'),
     "schedule": ('plant_schedule', 'wilting_schedule'),
@@ -73,6 +74,7 @@ if TYPE_CHECKING:  # static analysers and IDEs see plain imports
     from .model import LeafModel as LeafModel
     from .outline import Outline as Outline
     from .plant import LeafInstance as LeafInstance, Plant as Plant, cucumber_plant as cucumber_plant, strip_leaf as strip_leaf
+    from .points import PointCloud as PointCloud, check_cloud as check_cloud, points_from_depth as points_from_depth, read_points as read_points, select_leaf as select_leaf, write_points_ply as write_points_ply
     from .report import write_report as write_report
     from .scan import ScanTemplate as ScanTemplate, template_from_scan as template_from_scan
     from .schedule import plant_schedule as plant_schedule, wilting_schedule as wilting_schedule

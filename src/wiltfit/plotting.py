@@ -1,4 +1,9 @@
-"""Matplotlib figures of leaf meshes and their venation skeletons (3D, cm, +Z up)."""
+"""Matplotlib figures of leaf meshes and their venation skeletons (3D, cm, +Z up), and of point
+clouds against a fitted mesh.
+
+:func:`plot_points_fit` builds its figure on :class:`matplotlib.figure.Figure` directly (no pyplot
+state), so it is safe to make from scripts, tests and the command line.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +11,7 @@ import numpy as np
 
 from ._errors import WiltfitError
 
-__all__ = ["plot_leaf"]
+__all__ = ["plot_leaf", "plot_points_fit"]
 
 
 def plot_leaf(
@@ -107,3 +112,133 @@ def plot_leaf(
     if title:
         ax.set_title(title)
     return ax
+
+
+def _surface_samples(V: np.ndarray, F: np.ndarray, max_samples: int = 120_000) -> np.ndarray:
+    """Points spread over every triangle of a mesh: a barycentric lattice of the same number of
+    steps per edge on every face (at least 2), as fine as ``max_samples`` allows, plus the
+    vertices."""
+    k = 2
+    while (k + 2) * (k + 3) // 2 * len(F) <= max_samples and k < 64:
+        k += 1
+    i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+    keep = i + j <= k
+    a, b = i[keep] / k, j[keep] / k
+    w = np.column_stack([1.0 - a - b, a, b])  # (m, 3)
+    pts = np.einsum("mk,fkd->fmd", w, V[F]).reshape(-1, 3)
+    return np.concatenate([V, pts])
+
+
+def plot_points_fit(
+    xyz,
+    mesh_vertices,
+    mesh_faces,
+    path=None,
+    *,
+    title: str | None = None,
+    max_points: int = 20000,
+):
+    """A point cloud against a fitted leaf mesh: a 3D view and side and top projections.
+
+    Parameters
+    ----------
+    xyz : (N, 3) float or PointCloud
+        The points, cm.
+    mesh_vertices : (M, 3) float
+        The mesh's vertices, cm.
+    mesh_faces : (F, 3) int
+        Its triangles, indices into ``mesh_vertices``.
+    path : str or os.PathLike, optional
+        Write the figure here as a PNG (atomically; 100 dpi, 1300 x 560 px).
+    title : str, optional
+        A title over the figure.
+    max_points : int, optional
+        Draw at most this many points (an even random subset, the same every time).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Left, a 3D view (+Z up) of the points coloured by their distance to the mesh and the
+        mesh as a translucent surface; right, the side (X-Z) and top (X-Y) projections with the
+        mesh's triangles over the points, equal aspect, axes in cm; one colour bar, in mm.
+
+    Raises
+    ------
+    WiltfitError
+        Points or vertices that are not finite ``(k, 3)`` arrays, faces that are not
+        ``(F, 3)`` indices into the vertices, or ``max_points`` < 1.
+
+    Notes
+    -----
+    A point's distance is to the nearest of many points spread evenly over every triangle
+    (``scipy.spatial.cKDTree``), so it is at most about half that lattice's spacing too large:
+    a picture, not a measurement.
+    """
+    import io
+
+    from matplotlib.figure import Figure
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+    from scipy.spatial import cKDTree
+
+    from . import _atomic
+    from .images import check_int
+    from .points import PointCloud, check_cloud
+
+    if isinstance(xyz, PointCloud):
+        xyz = xyz.xyz
+    P = check_cloud(xyz, "xyz")
+    V = check_cloud(mesh_vertices, "mesh_vertices")
+    F = np.asarray(mesh_faces)
+    if F.ndim != 2 or F.shape[1] != 3 or F.shape[0] == 0:
+        raise WiltfitError(f"mesh_faces must be an (F, 3) array of triangles, F >= 1; got shape {F.shape}")
+    if F.dtype.kind not in "iu":
+        raise WiltfitError(f"mesh_faces must hold vertex indices (integers); got dtype {F.dtype}")
+    if F.min() < 0 or F.max() >= len(V):
+        raise WiltfitError(f"mesh_faces index vertices {F.min()}..{F.max()}, but there are {len(V)}")
+    F = F.astype(np.int64)
+    n_max = check_int(max_points, "max_points", 1)
+    if len(P) > n_max:
+        P = P[np.sort(np.random.default_rng(0).choice(len(P), n_max, replace=False))]
+    dist_mm, _ = cKDTree(_surface_samples(V, F)).query(P)
+    dist_mm = dist_mm * 10.0
+    vmax = max(float(np.percentile(dist_mm, 99)), 1e-3)
+
+    fig = Figure(figsize=(13, 5.6), layout="constrained")
+    grid = fig.add_gridspec(2, 2, width_ratios=(1.15, 1.0))
+    ax3 = fig.add_subplot(grid[:, 0], projection="3d")
+    side = fig.add_subplot(grid[0, 1])
+    top = fig.add_subplot(grid[1, 1])
+    kw = dict(c=dist_mm, cmap="viridis", vmin=0.0, vmax=vmax, s=2, linewidths=0)
+    sc = ax3.scatter(P[:, 0], P[:, 1], P[:, 2], depthshade=False, **kw)
+    ax3.add_collection3d(
+        Poly3DCollection(V[F], facecolor=(0.35, 0.6, 0.25, 0.25), edgecolor=(0.15, 0.3, 0.1, 0.3), linewidths=0.2)
+    )
+    both = np.concatenate([P, V])
+    lo, hi = both.min(axis=0), both.max(axis=0)
+    span = np.maximum(hi - lo, 1e-6)
+    pad = 0.03 * span.max()
+    ax3.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax3.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax3.set_zlim(lo[2] - pad, hi[2] + pad)
+    ax3.set_box_aspect(tuple(span + 2 * pad))
+    ax3.view_init(elev=25, azim=-60)
+    ax3.set_xlabel("X (cm)")
+    ax3.set_ylabel("Y (cm)")
+    ax3.set_zlabel("Z (cm)")
+    ax3.set_title("3D (+Z up)", fontsize=10)
+    for ax, (i, j), name in ((side, (0, 2), "side (X-Z)"), (top, (0, 1), "top (X-Y)")):
+        ax.scatter(P[:, i], P[:, j], rasterized=True, **kw)
+        ax.triplot(V[:, i], V[:, j], F, color=(0.8, 0.1, 0.1), linewidth=0.3, alpha=0.6)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("X (cm)")
+        ax.set_ylabel(("X", "Y", "Z")[j] + " (cm)")
+        ax.set_title(name, fontsize=10)
+    cb = fig.colorbar(sc, ax=[side, top], shrink=0.9)
+    cb.set_label("distance to the mesh (mm)")
+    if title:
+        fig.suptitle(title)
+    if path is not None:
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=100)
+        _atomic.write_bytes(path, buf.getvalue())
+    return fig

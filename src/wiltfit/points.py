@@ -836,16 +836,19 @@ def points_from_depth(
 _MAX_PAIRS = 40_000_000
 
 
-def _spacing(tree, xyz: np.ndarray) -> float:
-    """The median distance of a point to its nearest neighbour (from up to 20 000 points)."""
+def _default_radius(tree, xyz: np.ndarray) -> float:
+    """Twice the median distance of a point to its 6th nearest neighbour (from up to 20 000
+    points): about 3 spacings on a regular scan, and wide enough that the edges of a randomly
+    sampled surface stay linked. 0 when every point coincides."""
     n = len(xyz)
     if n < 2:
         return 0.0
+    k = min(6, n - 1)
     idx = np.arange(n) if n <= 20_000 else np.random.default_rng(0).choice(n, 20_000, replace=False)
-    dist, _ = tree.query(xyz[idx], k=2)
-    nn = dist[:, 1]
-    nn = nn[nn > 0]
-    return float(np.median(nn)) if nn.size else 0.0
+    dist, _ = tree.query(xyz[idx], k=k + 1)
+    dk = dist[:, k]
+    dk = dk[dk > 0]
+    return 2.0 * float(np.median(dk)) if dk.size else 0.0
 
 
 def _clusters(tree, xyz: np.ndarray, radius: float) -> np.ndarray:
@@ -881,8 +884,9 @@ def select_leaf(cloud, *, seed_xyz=None, label=None, radius_cm: float | None = N
         The leaf is the points labelled so (``cloud.labels == label``). With ``seed_xyz`` too,
         it is the cluster holding the seed among those points.
     radius_cm : float, optional
-        Points closer than this are linked into one cluster. Default three times the median
-        distance of a point to its nearest neighbour.
+        Points closer than this are linked into one cluster. Default twice the median distance
+        of a point to its 6th nearest neighbour: about three point spacings on a regular scan,
+        and enough to keep the sparser edges of an irregularly sampled leaf linked to it.
 
     Returns
     -------
@@ -924,8 +928,7 @@ def select_leaf(cloud, *, seed_xyz=None, label=None, radius_cm: float | None = N
     xyz = cloud.xyz[keep]
     tree = cKDTree(xyz)
     if radius_cm is None:
-        spacing = _spacing(tree, xyz)
-        radius = 3.0 * spacing if spacing > 0 else 1e-9
+        radius = _default_radius(tree, xyz) or 1e-9
     else:
         radius = check_positive(radius_cm, "radius_cm", "cm")
     nearest = None

@@ -325,14 +325,14 @@ def test_depth_plane_and_sphere_lie_on_their_surfaces():
     cs = points_from_depth(sphere, K, depth_unit="m")
     assert len(cs) == hit.sum() > 500
     cam = _world_to_cv(cs.xyz)
-    assert np.abs(np.linalg.norm(cam - SPHERE_C, axis=1) - SPHERE_R).max() < 0.01
+    assert np.abs(np.linalg.norm(cam - SPHERE_C, axis=1) - SPHERE_R).max() < 1e-6  # float depth: exact
     assert np.all(cam[:, 2] <= SPHERE_C[2] + 1e-9)  # the near cap only
 
     skewed = K.copy()
-    skewed[0, 1] = 6.0  # a skewed pixel grid
+    skewed[0, 1] = 40.0  # a skewed pixel grid
     cs = points_from_depth(_render_sphere_m(skewed), skewed, depth_unit="m")
     cam = _world_to_cv(cs.xyz)
-    assert np.abs(np.linalg.norm(cam - SPHERE_C, axis=1) - SPHERE_R).max() < 0.01
+    assert np.abs(np.linalg.norm(cam - SPHERE_C, axis=1) - SPHERE_R).max() < 1e-6  # float depth: exact
 
 
 def test_depth_with_camera_to_world_mask_and_colour(rng):

@@ -258,6 +258,12 @@ def test_las_round_trip(tmp_path, rng):
     other = read_points(path, unit="m", label_column="user_data")
     np.testing.assert_array_equal(other.labels, np.asarray(las.user_data))
     assert np.ptp(read_points(path, unit="mm").xyz, axis=0).max() < 0.04  # just scaled
+    bad = tmp_path / "bad.las"
+    bad.write_bytes(b"LASF" + bytes(60))
+    with pytest.raises(WiltfitError, match="bad.las' is not a readable LAS file"):
+        read_points(bad)
+    with pytest.raises(WiltfitError, match="no dimension 'leaf_id'"):
+        read_points(path, unit="m", label_column="leaf_id")
 
 
 def test_las_without_laspy_says_how_to_install(tmp_path, monkeypatch):

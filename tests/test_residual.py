@@ -126,13 +126,13 @@ def test_the_nearest_vertices_faces_find_the_nearest_triangle():
     """Measured against the faces around its four nearest vertices only, each sample's
     distance is the one against every face (a rectangle's mesh, samples inside, on and beyond
     it)."""
-    from wiltfit.residual import _near_faces, triangle_distance
+    from wiltfit.residual import nearest_faces, triangle_distance
 
     verts, faces, vf = _grid_mesh()
     rng = np.random.default_rng(2)
     S = jnp.asarray(rng.uniform([20, 15], [80, 60], (300, 2)))
     tri = jnp.asarray(verts)[faces]
     d_all = np.min(np.asarray(triangle_distance(S[:, None, :], tri[None])), axis=1)
-    cand = _near_faces(S, jnp.asarray(verts), jnp.asarray(vf), 4)
+    cand = nearest_faces(S, jnp.asarray(verts), jnp.asarray(vf), 4)
     d_near = np.min(np.asarray(triangle_distance(S[:, None, :], tri[cand])), axis=1)
     np.testing.assert_allclose(d_near, d_all, atol=1e-9)

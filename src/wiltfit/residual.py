@@ -17,6 +17,7 @@ itself is pure JAX. Pixels are ``(u, v) = (column, row)``.
 from __future__ import annotations
 
 import functools
+import math
 
 import equinox as eqx
 import jax
@@ -28,7 +29,7 @@ from ._errors import WiltfitError
 from .camera import OrthographicCamera, PinholeCamera
 from .silhouette import signed_distance
 
-__all__ = ["ViewTarget", "signed_distance", "silhouette_residual", "sample_sdf", "triangle_distance", "DEFAULTS"]
+__all__ = ["ViewTarget", "signed_distance", "silhouette_residual", "sample_sdf", "triangle_distance", "DEFAULTS", "PointTarget", "point_residual", "point_triangle_distance", "even_subset", "POINT_DEFAULTS", "POINT_UNIT_CM", "nearest_faces"]
 
 #: Sizes of a :class:`ViewTarget` (fixed, so that one compiled residual serves every photo).
 DEFAULTS = dict(grid=160, n_boundary=160, n_interior=96)
@@ -64,6 +65,7 @@ class ViewTarget(eqx.Module):
     weights: Float[Array, " K"]
     camera: OrthographicCamera | PinholeCamera
     shape: tuple[int, int]
+    offset_dim = 2  # the base offset is a pixel shift (a class constant, not a field)
 
     @classmethod
     def from_mask(
@@ -240,7 +242,7 @@ def _argmin_rows(x):
     return jnp.min(jnp.where(x <= m, idx, x.shape[1]), axis=1)
 
 
-def _near_faces(samples, vertices, vertex_faces, k: int):
+def nearest_faces(samples, vertices, vertex_faces, k: int):
     """``(K, k m)`` candidate faces of each sample: those listed for its ``k`` nearest vertices."""
     s32, v32 = samples.astype(jnp.float32), vertices.astype(jnp.float32)  # a search: single precision
     # |v|^2 - 2 s.v ranks the vertices by distance like |s - v|^2, as one matrix product
@@ -333,7 +335,7 @@ def silhouette_residual(
         else:
             # the faces around each sample's few nearest vertices: a triangle that covers a
             # sample, or is nearest to it, has a vertex among them (one edge length away)
-            cand = _near_faces(S, jax.lax.stop_gradient(pixels), jnp.asarray(vertex_faces), n_near_vertices)
+            cand = nearest_faces(S, jax.lax.stop_gradient(pixels), jnp.asarray(vertex_faces), n_near_vertices)
         d2, inside = _triangle_distance2(S[:, None, :].astype(jnp.float32), tri_ng[cand].astype(jnp.float32))
         rank = jnp.where(inside, -d2, d2)  # (K, c): signed squared distance
         if face_valid is not None:
@@ -348,3 +350,170 @@ def silhouette_residual(
     d = jax.nn.softplus(sharpness * d) / sharpness + 1e-3
     r_cov = jnp.sqrt(0.5 * target.weights) * _cauchy(d, robust_px)
     return jnp.concatenate([r_in, r_cov])
+
+
+# ----------------------------------------------------------------------------- point clouds
+#: Sizes of a :class:`PointTarget` (fixed, so that one compiled residual serves every cloud).
+POINT_DEFAULTS = dict(n_points=2048)
+#: Length of the point residual's unit, cm: distances are counted in these (a photo's pixel at
+#: 40 px/cm), so that the fit's priors weigh the same against a cloud as against a photo.
+POINT_UNIT_CM = 0.025
+
+
+class PointTarget(eqx.Module):
+    """A point cloud of one leaf, in fixed-size arrays for the residual.
+
+    The points are stored relative to ``anchor`` (a guess of the leaf base, cm) and in units of
+    ``POINT_UNIT_CM``; the fit's base offset for this target is a 3D translation in those units.
+
+    Attributes
+    ----------
+    points : (N, 3) float
+        Up to ``n_points`` of the cloud's points (a spatially even subset of a larger cloud),
+        relative to ``anchor``, in units of ``POINT_UNIT_CM``; placeholders repeat a point.
+    weights : (N,) float
+        Weight of each point, summing to 1 (0 for placeholders).
+    anchor : (3,) float
+        World position (cm) the points are relative to.
+    """
+
+    points: Float[Array, "N 3"]
+    weights: Float[Array, " N"]
+    anchor: Float[Array, "3"]
+    offset_dim = 3  # the base offset is a 3D translation (a class constant, not a field)
+
+    @classmethod
+    def from_points(
+        cls, xyz, *, anchor, weights=None, n_points: int = POINT_DEFAULTS["n_points"], seed: int = 0
+    ) -> "PointTarget":
+        """Build from (M, 3) points in cm (NumPy, outside traced code): a larger cloud is thinned
+        to ``n_points`` spread evenly over the leaf (one point per cell of a voxel grid sized to
+        keep about that many, then at random), a smaller one padded with weight-0 copies."""
+        xyz = np.asarray(xyz, dtype=float)
+        w = np.ones(len(xyz)) if weights is None else np.asarray(weights, dtype=float)
+        if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) < 3:
+            raise WiltfitError(f"points must be an array (N, 3) with N >= 3; got shape {xyz.shape}")
+        if w.shape != (len(xyz),) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+            raise WiltfitError("point weights must be one finite number >= 0 per point, not all 0")
+        keep = w > 0
+        xyz, w = xyz[keep], w[keep]
+        if len(xyz) > n_points:
+            pick = even_subset(xyz, n_points, seed=seed)
+            xyz, w = xyz[pick], w[pick]
+        n = len(xyz)
+        P = np.repeat(xyz[:1], n_points, axis=0)
+        P[:n] = xyz
+        W = np.zeros(n_points)
+        W[:n] = w / w.sum()
+        a = np.asarray(anchor, dtype=float).reshape(3)
+        return cls(jnp.asarray((P - a) / POINT_UNIT_CM), jnp.asarray(W), jnp.asarray(a))
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.points.shape[-2])
+
+
+def even_subset(xyz: np.ndarray, k: int, *, seed: int = 0) -> np.ndarray:
+    """Indices of ``k`` of the points ``(M, 3)``, spread evenly in space: a voxel grid whose
+    cells hold about one of them each, one point per occupied cell (the cells in random order,
+    so a dense patch does not outvote a sparse one), topped up at random."""
+    xyz = np.asarray(xyz, dtype=float)
+    M = len(xyz)
+    rng = np.random.default_rng(seed)
+    if M <= k:
+        return np.arange(M)
+    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    ext = np.maximum(hi - lo, 1e-9)
+    # a surface of area ~ the two largest extents' product: cells of side sqrt(area / k)
+    a, b = np.sort(ext)[-2:]
+    side = math.sqrt(a * b / k)
+    for _ in range(8):
+        cell = np.floor((xyz - lo) / side).astype(np.int64)
+        _, first = np.unique(cell, axis=0, return_index=True)
+        if len(first) >= k:
+            break
+        side *= 0.8
+    order = rng.permutation(len(first))
+    pick = first[order][:k]
+    if len(pick) < k:
+        rest = np.setdiff1d(np.arange(M), pick)
+        pick = np.concatenate([pick, rng.choice(rest, k - len(pick), replace=False)])
+    return np.sort(pick)
+
+
+def point_triangle_distance(points, tri):
+    """Distance (in the points' unit) of 3D points to 3D triangles (exact: to the plane inside
+    the triangle, to the nearest edge outside; a degenerate triangle is its edges).
+
+    ``points`` (..., 3) and ``tri`` (..., 3, 3) broadcast against each other. Pure JAX."""
+    return jnp.sqrt(_point_triangle_distance2(points, tri) + 1e-12)
+
+
+def _point_triangle_distance2(p, tri):
+    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    n = jnp.cross(b - a, c - a)
+    nn = jnp.sum(n * n, axis=-1)
+    h = jnp.sum((p - a) * n, axis=-1)
+
+    def side(u, v):  # > 0 where p projects on the inner side of edge u -> v
+        return jnp.sum(jnp.cross(v - u, p - u) * n, axis=-1)
+
+    inside = (side(a, b) >= 0) & (side(b, c) >= 0) & (side(c, a) >= 0) & (nn > 1e-18)
+
+    def seg(u, v):
+        e = v - u
+        w = p - u
+        s = jnp.clip(jnp.sum(w * e, axis=-1) / jnp.maximum(jnp.sum(e * e, axis=-1), 1e-18), 0.0, 1.0)
+        r = w - s[..., None] * e
+        return jnp.sum(r * r, axis=-1)
+
+    edge = jnp.minimum(jnp.minimum(seg(a, b), seg(b, c)), seg(c, a))
+    return jnp.where(inside, h * h / jnp.maximum(nn, 1e-18), edge)
+
+
+def point_residual(
+    vertices: Float[Array, "V 3"],
+    target: PointTarget,
+    *,
+    faces,
+    vertex_faces,
+    face_valid,
+    samples,
+    sample_weights,
+    robust: Float[ArrayLike, ""] = 20.0,
+    surface_weight: float = float(__import__("os").environ.get("WF_SURF_W", "1.0")),
+    n_near_vertices: int = int(__import__("os").environ.get("WF_NEAR", "4")),
+) -> Float[Array, " r"]:
+    """Residual vector (in ``POINT_UNIT_CM``) between a 3D mesh and a point cloud, both ways.
+
+    **points on the leaf**: ``sqrt(w_k) · ρ(d_k)`` for each point ``k``, ``d_k`` its distance
+    to the nearest triangle (among the faces around its ``n_near_vertices`` nearest vertices),
+    ``ρ`` a Cauchy function of scale ``robust``: outliers, a stem and a neighbouring leaf cost
+    little and pull little.
+
+    **leaf on the points**: ``sqrt(surface_weight · w_j) · ρ(e_j)`` for each leaf sample ``j``
+    (the mesh points ``samples`` of weights ``sample_weights``: vertices, then face centroids),
+    ``e_j`` its distance to the nearest point: a leaf reaching where there are no points costs,
+    but a hole in the scan (steep parts a scanner misses) no more than ``ρ`` allows.
+
+    ``vertices`` are in the target's frame and unit (relative to its anchor). Pure JAX.
+    """
+    P, w = target.points, target.weights
+    faces = jnp.asarray(faces)
+    v_ng = jax.lax.stop_gradient(vertices)
+    tri_ng = v_ng[faces]
+    cand = nearest_faces(P, v_ng, jnp.asarray(vertex_faces), n_near_vertices)  # (N, c)
+    d2 = _point_triangle_distance2(P[:, None, :].astype(jnp.float32), tri_ng[cand].astype(jnp.float32))
+    d2 = jnp.where(jnp.asarray(face_valid)[cand], d2, jnp.inf)
+    k = jnp.take_along_axis(cand, _argmin_rows(d2)[:, None], axis=1)[:, 0]
+    d = _per_point_jvp(point_triangle_distance, 0, P, vertices[faces[k]])
+    r_pts = jnp.sqrt(w) * _cauchy(d, robust)
+
+    S = samples
+    s32, p32 = jax.lax.stop_gradient(S).astype(jnp.float32), P.astype(jnp.float32)
+    # placeholders repeat a real point, so they never change which point is nearest
+    e2 = jnp.sum(p32 * p32, axis=1)[None, :] - 2.0 * s32 @ p32.T
+    near = P[_argmin_rows(e2)]
+    e = jnp.sqrt(jnp.sum((S - near) ** 2, axis=-1) + 1e-6)
+    r_surf = jnp.sqrt(surface_weight * sample_weights) * _cauchy(e, robust)
+    return jnp.concatenate([r_pts, r_surf])

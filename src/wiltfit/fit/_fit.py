@@ -152,7 +152,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     a1 = args_for(STAGES["profile"])
     coarse = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf, **SCORE_SAMPLES) for v in views]
     a0 = make_args(lay.arrays, coarse, STAGES["profile"].replace(incline=incline), y_ref=y_ref, base_known=known, robust_px=robust)
-    losses = _score(sol, Y, a0)
+    losses = score_starts(sol, Y, a0)
     pick = pick_diverse(losses, keys, N_TRACKS)
     Y0 = [Y[i] for i in pick]
     if case.warm is not None:
@@ -163,7 +163,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     # stage 1 on every track; stages 2-4 go on from the best
     stage2 = STAGES["joints"].replace(ref=case.temporal_weight if case.warm is not None else 0.0)
     stage3 = STAGES["refine"].replace(ref=stage2.ref)
-    Ys, codes, n, loss, _ = _solve(sol1, Y0, a1)
+    Ys, codes, n, loss, _ = solve_stage(sol1, Y0, a1)
     steps += int(n.sum())
     froms = [int(np.argmin(np.where(np.isfinite(loss), loss, np.inf)))]
     rivals = _rivals(sol1, lay, Ys, loss, froms[0], a1, len(views))
@@ -171,13 +171,13 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     a3 = args_for(stage3)
     for i in froms:
         y = Ys[i : i + 1]
-        y, code, n2, l2, _ = _solve(sol, y, args_for(stage2))
-        y, code, n3, l3, rj = _solve(sol, y, a3)
+        y, code, n2, l2, _ = solve_stage(sol, y, args_for(stage2))
+        y, code, n3, l3, rj = solve_stage(sol, y, a3)
         steps += int(n2.sum() + n3.sum())
         cand = (float(l3[0]), y[0], int(code[0]), (rj[0][0], rj[1][0]))
         # stage 4: the side veins restarted; the lower cost wins
         if len(lay.veins) > 1:
-            y4, code4, n4, l4, rj4 = _solve(sol, _restart_veins(lay, y[0])[None], a3)
+            y4, code4, n4, l4, rj4 = solve_stage(sol, _restart_veins(lay, y[0])[None], a3)
             steps += int(n4.sum())
             if np.isfinite(l4[0]) and not (np.isfinite(cand[0]) and cand[0] <= l4[0]):
                 cand = (float(l4[0]), y4[0], int(code4[0]), (rj4[0][0], rj4[1][0]))
@@ -221,7 +221,7 @@ def _rivals(sol, lay, Ys, loss, best, args, n_views) -> str:
     return ""
 
 
-def _score(sol, Y: np.ndarray, args) -> np.ndarray:
+def score_starts(sol, Y: np.ndarray, args) -> np.ndarray:
     """Stage-1 cost of every candidate, ``SCORE_CHUNK`` at a time."""
     out = []
     for i in range(0, len(Y), SCORE_CHUNK):
@@ -233,7 +233,7 @@ def _score(sol, Y: np.ndarray, args) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _solve(sol, Y0: np.ndarray, args):
+def solve_stage(sol, Y0: np.ndarray, args):
     """One stage on every track (a stage out of steps hands on where it got to)."""
     y, code, n, loss, r, J = (np.asarray(x) for x in sol.solve(jnp.asarray(Y0), args))
     return y, code, n.astype(int), loss, (r, J)
@@ -249,15 +249,16 @@ def _restart_veins(lay: Layout, y) -> np.ndarray:
 _LAYOUTS: dict = {}
 
 
-def layout_of(template, n_views: int) -> Layout:
-    """The template's :class:`Layout` (built once per template and number of views)."""
+def layout_of(template, n_views: int, offset_dim: int = 2) -> Layout:
+    """The template's :class:`Layout` (built once per template, number of views and kind of
+    base offset)."""
     import weakref
 
-    key = (id(template), n_views)
+    key = (id(template), n_views, offset_dim)
     ent = _LAYOUTS.get(key)
     if ent is not None and ent[0]() is template:
         return ent[1]
-    lay = Layout(template, n_views)
+    lay = Layout(template, n_views, offset_dim=offset_dim)
     try:
         ref = weakref.ref(template)
     except TypeError:  # not weak-referenceable: keep it alive with its layout
@@ -299,7 +300,7 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args, r,
         s_px = float(v.camera.px_per_cm) if isinstance(v.camera, OrthographicCamera) else 50.0
         quality.append(fit_quality(m, v.mask, length_px=scale * float(template.length_cm) * s_px))
         bases.append((np.asarray(_project(v.camera, jnp.zeros((1, 3))))[0] + off[k]).tolist())
-    t_se, pose_se = _standard_errors(lay, y, r, J, nJ, scale)
+    t_se, pose_se = standard_errors(lay, y, r, J, nJ, scale)
     poseinfo = dict(
         azimuth_deg=math.degrees(p[0]), inclination_deg=math.degrees(p[1]), roll_deg=math.degrees(p[2]),
         scale=scale, base_px=bases,
@@ -339,7 +340,7 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args, r,
     )
 
 
-def _standard_errors(lay: Layout, y, r, J, n_joints: int, scale: float):
+def standard_errors(lay: Layout, y, r, J, n_joints: int, scale: float):
     """Gauss-Newton standard errors from the Jacobian at the solution; NaN for what the
     residual does not determine (a column of zeros, or a singular normal matrix)."""
     m_res, n_par = J.shape
@@ -372,7 +373,7 @@ def _standard_errors(lay: Layout, y, r, J, n_joints: int, scale: float):
     t_se[0] = np.nan  # the root's t is unused
     pose_se = dict(
         azimuth_deg=math.degrees(sd[0]), inclination_deg=math.degrees(sd[1]), roll_deg=math.degrees(sd[2]),
-        scale=scale * sd[3], base_px=(sd[N_POSE:c0].reshape(-1, 2) * OFFSET_PX).tolist(),
+        scale=scale * sd[3], base_px=(sd[N_POSE:c0].reshape(-1, lay.offset_dim) * OFFSET_PX).tolist(),
     )
     return t_se, pose_se
 

@@ -35,7 +35,7 @@ from jaxtyping import Array, Float
 from ..camera import gravity_in_leaf, leaf_rotation
 from ..deform import skin
 from ..kinematics import pose
-from ..residual import silhouette_residual
+from ..residual import POINT_UNIT_CM, PointTarget, point_residual, silhouette_residual
 from ._export import Persistent
 from ._template import N_POSE, OFFSET_PX, TemplateArrays
 
@@ -116,17 +116,18 @@ class FitArgs(eqx.Module):
     robust_px: Float[Array, " v"]
 
 
-def _split(y, n_views: int, n_coef: int):
+def _split(y, n_views: int, n_coef: int, offset_dim: int = 2):
     p = y[:N_POSE]
-    c0 = N_POSE + 2 * n_views
-    off = (y[N_POSE:c0] * OFFSET_PX).reshape(n_views, 2)
+    c0 = N_POSE + offset_dim * n_views
+    off = (y[N_POSE:c0] * OFFSET_PX).reshape(n_views, offset_dim)
     return p, off, y[c0 : c0 + n_coef], y[c0 + n_coef :]
 
 
-def world_vertices(y, tpl: TemplateArrays, n_views: int):
-    """``(world vertices (V, 3) cm, base offsets (views, 2) px, t (J,), joints (J, 3) cm)`` of
-    unscaled parameters ``y``. Pure JAX."""
-    p, off, coef, delta = _split(y, n_views, tpl.basis.shape[1])
+def world_vertices(y, tpl: TemplateArrays, n_views: int, offset_dim: int = 2):
+    """``(world vertices (V, 3) cm, base offsets (views, offset_dim), t (J,), joints (J, 3) cm)``
+    of unscaled parameters ``y`` (a photo's offset is a pixel shift, px; a cloud's a 3D
+    translation in :data:`wiltfit.residual.POINT_UNIT_CM`). Pure JAX."""
+    p, off, coef, delta = _split(y, n_views, tpl.basis.shape[1], offset_dim)
     R = leaf_rotation(jnp.rad2deg(p[0]), jnp.rad2deg(p[1]), jnp.rad2deg(p[2]))
     scale = jnp.exp(p[3])
     t = jax.nn.sigmoid(tpl.basis @ coef + delta)
@@ -140,10 +141,21 @@ def residual(ys, args: FitArgs):
     is the cost in px²)."""
     tpl, w = args.tpl, args.w
     nv = len(args.targets)
+    dim = args.targets[0].offset_dim  # every target of a fit is of one kind
     y = ys / args.colscale
-    world, off, t, _ = world_vertices(y, tpl, nv)
+    world, off, t, _ = world_vertices(y, tpl, nv, dim)
     res = []
     for k, tg in enumerate(args.targets):
+        if isinstance(tg, PointTarget):  # a cloud: the mesh in the target's frame and unit
+            local = world / POINT_UNIT_CM + off[k]
+            samples = jnp.concatenate([local[tpl.inside_idx], jnp.mean(local[tpl.inside_faces], axis=1)])
+            res.append(
+                point_residual(
+                    local, tg, faces=tpl.faces, vertex_faces=tpl.vertex_faces, face_valid=tpl.face_valid,
+                    samples=samples, sample_weights=tpl.inside_w, robust=args.robust_px[k],
+                )
+            )
+            continue
         px = tg.camera.project(world) + off[k]
         res.append(
             silhouette_residual(
@@ -152,11 +164,11 @@ def residual(ys, args: FitArgs):
                 point_weights=tpl.inside_w, vertex_faces=tpl.vertex_faces,
             )
         )
-    p, off, coef, delta = _split(y, nv, tpl.basis.shape[1])
+    p, off, coef, delta = _split(y, nv, tpl.basis.shape[1], dim)
     jv = tpl.joint_valid.astype(y.dtype)
     n = jnp.maximum(jnp.sum(jv), 1.0)
     n_rows = jnp.maximum(jnp.sum(jnp.any(tpl.d2 != 0, axis=1).astype(y.dtype)), 1.0)
-    c0 = N_POSE + 2 * nv
+    c0 = N_POSE + dim * nv
     res += [
         jnp.sqrt(w.flat / n) * t * jv,
         jnp.sqrt(w.delta / n) * delta * jv,
@@ -198,7 +210,7 @@ def _residual_unscaled(y, args):
 _LOSS = Persistent(jax.jit(jax.vmap(_loss, in_axes=(0, None))), "loss")
 _RESIDUAL = jax.jit(_residual_unscaled)
 _JACOBIAN = jax.jit(jax.jacfwd(_residual_unscaled))
-_WORLD = jax.jit(world_vertices, static_argnums=2)
+_WORLD = jax.jit(world_vertices, static_argnums=(2, 3))
 
 
 class Solver:
@@ -283,12 +295,13 @@ def get_solver(solver="levenberg-marquardt", max_steps: int = 60) -> Solver:
 
 def make_args(tpl, targets, stage: Stage, *, y_ref, base_known, robust_px) -> FitArgs:
     y_ref = jnp.asarray(np.asarray(y_ref, dtype=float))
+    dim = targets[0].offset_dim
     return FitArgs(
         tpl=tpl,
         targets=tuple(targets),
         w=stage.weights(),
         colscale=jnp.ones_like(y_ref),
         y_ref=y_ref,
-        base_known=jnp.asarray(np.repeat(np.asarray(base_known, dtype=float), 2)),
+        base_known=jnp.asarray(np.repeat(np.asarray(base_known, dtype=float), dim)),
         robust_px=jnp.asarray(np.asarray(robust_px, dtype=float)),
     )

@@ -24,7 +24,7 @@ import numpy as np
 
 from ._template import Layout
 
-__all__ = ["centreline", "side_base_candidates", "register_top", "candidates", "pick_diverse"]
+__all__ = ["profiles", "BENDS_UNIFORM", "BENDS_RISING", "centreline", "side_base_candidates", "register_top", "candidates", "pick_diverse"]
 
 #: Total bends of the midvein (deg, summed over its joints) tried from every starting pose.
 BENDS_UNIFORM = (0.5, 15.0, 35.0, 60.0, 90.0)
@@ -172,7 +172,7 @@ def _logit(t):
     return np.log(t / (1 - t))
 
 
-def _profiles(lay: Layout, model) -> list[np.ndarray]:
+def profiles(lay: Layout, model) -> list[np.ndarray]:
     """Profile coefficients of the starting wilts: uniform and tip-ward growing bends of the
     midvein of the totals in ``BENDS_*`` (side veins bend as the midvein's start does)."""
     mid = lay.veins[0]
@@ -206,7 +206,7 @@ def candidates(views, lay: Layout, model, *, anchors, starts=None):
     """
     from ..camera import OrthographicCamera
 
-    profiles = _profiles(lay, model)
+    profiles_ = profiles(lay, model)
     nv = len(views)
     ortho = all(isinstance(v.camera, OrthographicCamera) for v in views)
     tops = [k for k, v in enumerate(views) if ortho and v.view == "top"]
@@ -223,7 +223,7 @@ def candidates(views, lay: Layout, model, *, anchors, starts=None):
 
     def add(az, inc, roll, bases, key):
         off = offsets_for(bases)
-        for j, coef in enumerate(profiles):
+        for j, coef in enumerate(profiles_):
             Y.append(lay.pack(az, inc, roll, 0.0, off, coef, np.zeros(lay.n_joints)))
             keys.append(key + (j,))
 

@@ -147,13 +147,16 @@ class Layout:
     model : LeafModel
         The template.
     n_views : int
-        Views fitted jointly.
+        Views fitted jointly (or 1 for a point cloud).
+    offset_dim : int
+        Base-offset parameters per view: 2 (a pixel shift, photos) or 3 (a translation,
+        point clouds).
     pad : bool
         Pad to the size bucket (the default); ``False`` keeps the template's own sizes (one
         compiled solver for this template alone).
     """
 
-    def __init__(self, model, n_views: int, *, pad: bool = True):
+    def __init__(self, model, n_views: int, *, pad: bool = True, offset_dim: int = 2):
         skel = model.skeleton
         n = skel.n_joints
         rest = np.asarray(skel.rest, dtype=float)
@@ -163,6 +166,7 @@ class Layout:
         self.veins = veins
         self.n_joints = n
         self.n_views = n_views
+        self.offset_dim = int(offset_dim)
         s = np.zeros(n)  # arc position along the joint's own vein, 0 at its start, 1 at its end
         own = np.zeros(n, dtype=int)
         for k, idx in enumerate(veins):
@@ -262,18 +266,18 @@ class Layout:
             joint_valid=jnp.asarray(jvalid), restart_from=jnp.asarray(restart), vertex_faces=jnp.asarray(vf),
             length=jnp.asarray(float(model.length_cm)),
         )
-        self.n_params = N_POSE + 2 * n_views + C + J
+        self.n_params = N_POSE + self.offset_dim * n_views + C + J
         self.symmetric = _mirror_symmetric(verts, rest, float(model.length_cm))
 
     # slices of the flat parameter vector
     @property
     def coef_start(self) -> int:
-        return N_POSE + 2 * self.n_views
+        return N_POSE + self.offset_dim * self.n_views
 
     def split(self, y):
         p = y[..., :N_POSE]
         off = y[..., N_POSE : self.coef_start] * OFFSET_PX
-        off = off.reshape(off.shape[:-1] + (self.n_views, 2))
+        off = off.reshape(off.shape[:-1] + (self.n_views, self.offset_dim))
         coef = y[..., self.coef_start : self.coef_start + self.n_coef]
         delta = y[..., self.coef_start + self.n_coef :]
         return p, off, coef, delta

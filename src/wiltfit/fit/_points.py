@@ -1,0 +1,374 @@
+"""Fitting the wilting model to a 3D point cloud of one leaf: the photo fit's engine, in 3D.
+
+The unknowns are the photo fit's (azimuth, inclination, roll, scale, the profile coefficients
+and per-joint corrections of ``t``), with the base offset a 3D translation instead of a pixel
+shift; the residual is :func:`wiltfit.residual.point_residual` (robust, both ways: each point
+to the nearest leaf triangle, each leaf sample to the nearest point). The same compiled
+Levenberg–Marquardt solve, stages and scoring as the photo fit run it
+(:mod:`wiltfit.fit._objective`).
+
+Where it starts. Nothing from the truth: the base is one end of the cloud's longest extent (or
+near ``base``, a hint), the azimuth points from it to the farthest part of the cloud, and every
+start wilts by one of the photo fit's profiles with the inclination that puts its chord on the
+cloud's (a bend of total angle θ turns the chord θ/2 below the base's tangent), in both mirror
+images and three rolls. All are scored in one vectorised call; the best few, kept apart in base
+and mirror image, are solved.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._errors import WiltfitError
+from ..residual import POINT_UNIT_CM, PointTarget, nearest_faces, point_triangle_distance
+from ._fit import N_TRACKS, layout_of, score_starts, solve_stage, standard_errors
+from ._objective import OUTCOMES, STAGES, get_solver, make_args
+from ._result import FitResult
+from ._starts import BENDS_RISING, BENDS_UNIFORM, pick_diverse, profiles
+from ._template import N_POSE
+
+__all__ = ["fit_points", "point_distances", "CLOUD_STAGES", "MAX_MEDIAN_LENGTH", "MIN_COVERAGE"]
+
+#: The cloud fit's stages: the photo fit's, without a roll prior (a cloud shows the roll, and
+#: a mirror image is a roll of 180°) and with the robust scale (in POINT_UNIT_CM) of each.
+import os
+_SW = float(os.environ.get("WF_SCALE_W", "100"))
+CLOUD_STAGES = {
+    "profile": (STAGES["profile"].replace(roll=0.0, scale=_SW), 1.0),
+    "joints": (STAGES["joints"].replace(roll=0.0, scale=_SW), 0.4),
+    "refine": (STAGES["refine"].replace(roll=0.0, scale=_SW), 0.25),
+}
+#: A fit converges when its points' median distance to the mesh is at most this fraction of
+#: the leaf's length (and 1 mm at least) ...
+MAX_MEDIAN_LENGTH = 0.01
+MIN_MEDIAN_CM = 0.1
+#: ... and at least this fraction of the leaf's surface has a point near it (a leaf fitted
+#: into empty space does not; a scan with a hole does).
+MIN_COVERAGE = 0.5
+#: Points of the scoring stage (fewer than the solver's: it only ranks starts).
+SCORE_POINTS = 512
+#: Inclinations tried about each profile's (deg).
+INCLINE_STEPS = (-15.0, 0.0, 15.0)
+#: Rolls tried in each mirror image (deg).
+ROLLS = (-25.0, 0.0, 25.0)
+
+
+def _inliers(xyz: np.ndarray, k: int = 8) -> np.ndarray:
+    """Points whose ``k``-th neighbour is near (scattered outliers are not)."""
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(xyz).query(xyz, k=k + 1)
+    dk = d[:, -1]
+    return dk <= 4.0 * np.median(dk) + 1e-12
+
+
+def _far_pair(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two points farthest apart (on an even subset of at most 1500)."""
+    from ..residual import even_subset
+
+    sub = xyz[even_subset(xyz, 1500)] if len(xyz) > 1500 else xyz
+    d2 = np.sum(sub * sub, axis=1)[:, None] + np.sum(sub * sub, axis=1)[None, :] - 2 * sub @ sub.T
+    i, j = np.unravel_index(int(np.argmax(d2)), d2.shape)
+    return sub[i], sub[j]
+
+
+#: Where along the cloud's longest extent, from each end, the base is looked for (a fraction of
+#: the extent): at the end itself, or further in where a stem or petiole reaches beyond the blade.
+BASE_STEPS = (0.0, 0.1, 0.2, 0.3, 0.45)
+
+
+def _base_candidates(xyz: np.ndarray, base) -> list[tuple[int, np.ndarray]]:
+    """``(end, point)`` pairs where the base may be: a given base (end 0), else points at
+    ``BASE_STEPS`` along the cloud's longest extent from each of its two ends (0 and 1), each
+    the mean of the points near there."""
+    from scipy.spatial import cKDTree
+
+    if base is not None:
+        return [(0, np.asarray(base, dtype=float))]
+    a, b = _far_pair(xyz)
+    tree = cKDTree(xyz)
+    D = float(np.linalg.norm(b - a))
+    out = []
+    for end, (e, o) in enumerate(((a, b), (b, a))):
+        for f in BASE_STEPS:
+            q = e + f * (o - e)
+            q = xyz[tree.query(q)[1]]
+            near = tree.query_ball_point(q, 0.03 * D)
+            out.append((end, xyz[near].mean(axis=0) if len(near) else q))
+    return out
+
+
+def _starts(xyz, base_list, lay, template, anchor):
+    """Starting parameter vectors and keys ``(end, mirror, roll, inclination, profile)``: per
+    base, profile, inclination and mirror image, posed so that the start's chord points at the
+    far end of the cloud."""
+    profs = profiles(lay, template)
+    # how far each profile turns the chord below the base's tangent (deg): half a uniform
+    # bend's total, about a third of one that grows toward the tip
+    turns = [0.5 * b for b in BENDS_UNIFORM] + [b / 3.0 for b in BENDS_RISING]
+    Y, keys = [], []
+    for end, b in base_list:
+        d = xyz - b
+        far = d[np.argsort(np.linalg.norm(d, axis=1))[-max(len(d) // 50, 1):]].mean(axis=0)
+        az = math.atan2(far[1], far[0])
+        chord_down = math.degrees(math.atan2(-far[2], math.hypot(far[0], far[1])))
+        off = ((b - anchor) / POINT_UNIT_CM)[None]
+        for j, coef in enumerate(profs):
+            for ii, dinc in enumerate(INCLINE_STEPS):
+                inc = math.radians(-chord_down + turns[j] + dinc)
+                for mirror in (0, 1):
+                    for ir, roll in enumerate(ROLLS):
+                        rl = math.radians(roll + 180.0 * mirror)
+                        Y.append(lay.pack(az, inc, rl, 0.0, off, coef, np.zeros(lay.n_joints)))
+                        keys.append((end, mirror, ir, ii, j))
+    return np.array(Y), keys
+
+
+def _targets_for(xyz, weights, anchor, n):
+    return PointTarget.from_points(xyz, anchor=anchor, weights=weights, n_points=n)
+
+
+def fit_points(
+    points,
+    template,
+    *,
+    base=None,
+    weights=None,
+    solver: str = "levenberg-marquardt",
+    max_steps: int = 60,
+    n_points: int = 2048,
+) -> FitResult:
+    """Fit per-joint t and the pose of ``template`` to a 3D point cloud of one leaf.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+        The leaf's points, cm, world frame with +Z up (e.g. from
+        :func:`wiltfit.points.read_points`). Outliers, holes, a stem and parts of neighbouring
+        leaves are tolerated.
+    template : LeafModel
+        The leaf's flat model (from its scan, or a preset of the right length).
+    base : (3,) float, optional
+        Where the leaf base is, cm: a hint the fit stays near; estimated when absent.
+    weights : (N,) float, optional
+        Per-point weights (e.g. a scanner's confidence), >= 0.
+    solver, max_steps
+        As for :func:`wiltfit.fit.fit_views`.
+    n_points : int
+        Points the solver uses (a larger cloud is thinned evenly; keep the default to share
+        one compiled solver).
+
+    Returns
+    -------
+    FitResult
+        ``vertices``/``joints`` with the leaf base at the origin (the convention);
+        ``pose["base_xyz"]`` is where that base is in the cloud's frame. ``quality[0]`` holds
+        ``median_cm``, ``rms_cm`` (of the points within ``3 * median`` of the mesh), ``p90_cm``,
+        ``inlier_fraction``, ``coverage`` and ``tolerance_cm``; ``iou`` is NaN (no photo).
+    """
+    from ..images import finite_vector
+
+    from ..points import PointCloud, check_cloud
+
+    if isinstance(points, PointCloud):
+        weights = points.weights if weights is None else weights
+        points = points.xyz
+    xyz = check_cloud(points)
+    if len(xyz) < 10:
+        raise WiltfitError(f"points has {len(xyz)} points; a leaf needs at least 10")
+    if base is not None:
+        base = finite_vector(base, "base", 3, "a point (x, y, z) in cm")
+    if weights is not None:
+        weights = np.asarray(weights, dtype=float)
+        if weights.shape != (len(xyz),) or not np.all(np.isfinite(weights)) or np.any(weights < 0):
+            raise WiltfitError(f"weights must be one finite number >= 0 per point ({len(xyz)}); got shape {weights.shape}")
+    L = float(template.length_cm)
+    ext = float(np.linalg.norm(xyz.max(axis=0) - xyz.min(axis=0)))
+    if ext > 20.0 * L or ext < 0.05 * L:
+        raise WiltfitError(
+            f"the cloud is {ext:.3g} cm across and the template {L:.3g} cm long: is the points' unit right?"
+        )
+    sol = get_solver(solver, max_steps)
+    sol1 = get_solver(solver, min(max_steps, 30))
+    lay = layout_of(template, 1, offset_dim=3)
+    good = _inliers(xyz)
+    core = xyz[good]
+    bases = _base_candidates(core, base)
+    known = [base is not None]
+    y_ref = np.zeros(lay.n_params)
+
+    def args_for(stage_name, anchor, n, w=weights):
+        stage, robust_cm = CLOUD_STAGES[stage_name]
+        tg = _targets_for(xyz, w, anchor, n)
+        return make_args(lay.arrays, [tg], stage, y_ref=y_ref, base_known=known, robust_px=[robust_cm / POINT_UNIT_CM])
+
+    anchor = bases[0][1] if base is not None else core.mean(axis=0)
+    # stage 0: every start scored in one call; the best of each end and mirror image go on
+    Y, keys = _starts(core, bases, lay, template, anchor)
+    losses = score_starts(sol, Y, args_for("profile", anchor, SCORE_POINTS))
+    keys = [(k[0], k[1], 0, 0, 0) for k in keys]  # diverse in end and mirror image only
+    Y0 = Y[pick_diverse(losses, keys, N_TRACKS)]
+    steps = 0
+    a1 = args_for("profile", anchor, n_points)
+    Ys, codes, n, loss, _ = solve_stage(sol1, Y0, a1)
+    steps += int(n.sum())
+    best = _pick_end(sol, lay, template, Ys, loss, a1, xyz)
+    y = Ys[best : best + 1]
+    y, code, n2, _, _ = solve_stage(sol, y, args_for("joints", anchor, n_points))
+    # the last stage without the points far off the leaf (a stem beside the base, outliers)
+    w_fit = _trimmed_weights(sol, lay, template, y[0], a1, xyz, weights)
+    a3 = args_for("refine", anchor, n_points, w_fit)
+    y, code, n3, l3, (r, J) = solve_stage(sol, y, a3)
+    steps += int(n2.sum() + n3.sum())
+    return _finish(sol, lay, template, xyz, anchor, y[0], int(code[0]), steps, a3, r[0], J[0])
+
+
+#: Tracks whose stage-1 cost is within this factor of the best explain the points about as well:
+#: among them the one with the stem at its base wins.
+END_COST = 1.5
+
+
+def _placed(sol, tpl_arrays, y, anchor, n_vertices: int):
+    """The leaf's vertices and joints of ``y`` in the cloud's frame (cm)."""
+    world, off, _, joints = sol.world(jnp.asarray(y), tpl_arrays, 1, 3)
+    shift = np.asarray(anchor) + np.asarray(off)[0] * POINT_UNIT_CM
+    return np.asarray(world)[:n_vertices] + shift, np.asarray(joints) + shift
+
+
+def _off_leaf(d: np.ndarray) -> np.ndarray:
+    """Points far off the fitted leaf: beyond 4 robust standard deviations (and 2 mm)."""
+    med = float(np.median(d))
+    sigma = 1.4826 * float(np.median(np.abs(d - med)))
+    return d > max(med + 4.0 * sigma, 0.2)
+
+
+def _pick_end(sol, lay, template, Ys, loss, args, xyz) -> int:
+    """The track to go on with: of those about as good as the best (``END_COST``), the one with
+    the most points off the leaf near its base rather than its tip (a stem, or the petiole and
+    the plant it joins, leaves the blade at its base; nothing leaves the tip)."""
+    ok = np.isfinite(loss)
+    if not ok.any():
+        return 0
+    lb = float(np.min(loss[ok]))
+    anchor = np.asarray(args.targets[0].anchor)
+    tip = int(lay.veins[0][-1])
+    L = float(template.length_cm)
+    tg = args.targets[0]  # the solver's subset of the points, back in cm
+    sub = anchor + np.asarray(tg.points)[np.asarray(tg.weights) > 0] * POINT_UNIT_CM
+    best, best_key = 0, None
+    for i in range(len(Ys)):
+        if not (ok[i] and loss[i] <= END_COST * lb):
+            continue
+        v, j = _placed(sol, args.tpl, Ys[i], anchor, len(template.mesh.vertices))
+        far = _off_leaf(point_distances(sub, v, lay))
+        nb = np.linalg.norm(sub[far] - j[0], axis=1) < 0.3 * L
+        nt = np.linalg.norm(sub[far] - j[tip], axis=1) < 0.3 * L
+        key = (int(nb.sum()) - int(nt.sum()), -float(loss[i]))
+        if best_key is None or key > best_key:
+            best, best_key = i, key
+    return best
+
+
+def _trimmed_weights(sol, lay, template, y, args, xyz, weights):
+    """Per-point weights for the last stage: 0 for the points far off the leaf fitted so far."""
+    v, _ = _placed(sol, args.tpl, y, np.asarray(args.targets[0].anchor), len(template.mesh.vertices))
+    w = np.ones(len(xyz)) if weights is None else np.asarray(weights, dtype=float).copy()
+    w[_off_leaf(point_distances(xyz, v, lay))] = 0.0
+    return w if w.sum() > 0 else None
+
+
+@jax.jit
+def _distances_chunk(P, verts, faces, vertex_faces, face_valid):
+    cand = nearest_faces(P, verts, vertex_faces, 8)
+    tri = verts[faces]
+    d = point_triangle_distance(P[:, None, :], tri[cand])
+    d = jnp.where(face_valid[cand], d, jnp.inf)
+    return jnp.min(d, axis=1)
+
+
+def point_distances(xyz, vertices, lay, chunk: int = 4096) -> np.ndarray:
+    """Distance (cm) of every point to a mesh of the layout's faces (vertices padded to its
+    bucket), from the faces around each point's 8 nearest vertices; in fixed-size chunks (one
+    compiled program)."""
+    A = lay.arrays
+    V = np.asarray(A.vertices).copy()
+    V[: len(vertices)] = vertices
+    V[len(vertices) :] = vertices[0] + 1e4
+    Vj = jnp.asarray(V)
+    out = []
+    for i in range(0, len(xyz), chunk):
+        part = xyz[i : i + chunk]
+        pad = chunk - len(part)
+        if pad:
+            part = np.concatenate([part, np.repeat(part[:1], pad, axis=0)])
+        d = np.asarray(_distances_chunk(jnp.asarray(part), Vj, A.faces, A.vertex_faces, A.face_valid))
+        out.append(d[: chunk - pad])
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _finish(sol, lay, template, xyz, anchor, y, code, steps, args, r, J) -> FitResult:
+    from ..traits import leaf_traits
+
+    y = np.asarray(y, dtype=float)
+    messages = []
+    finite = bool(np.all(np.isfinite(y)))
+    if not finite:
+        messages.append("the solver produced non-finite parameters")
+        y = np.where(np.isfinite(y), y, 0.0)
+    world_pad, off, t, world_j = sol.world(jnp.asarray(y), args.tpl, 1, 3)
+    nV, nJ = len(template.mesh.vertices), template.n_joints
+    world_v, t, world_j = np.asarray(world_pad)[:nV], np.asarray(t)[:nJ], np.asarray(world_j)[:nJ]
+    base_xyz = np.asarray(anchor) + np.asarray(off)[0] * POINT_UNIT_CM
+    p = y[:N_POSE]
+    scale = float(np.exp(p[3]))
+    L = scale * float(template.length_cm)
+    placed = world_v + base_xyz
+    d = point_distances(xyz, placed, lay)
+    med = float(np.median(d))
+    inl = d <= max(3.0 * med, 1e-9)
+    tol = max(MAX_MEDIAN_LENGTH * L, MIN_MEDIAN_CM)
+    # the leaf's surface near the points: its samples within the tolerance of a point
+    from scipy.spatial import cKDTree
+
+    samp = np.concatenate([placed, placed[np.asarray(template.mesh.faces)].mean(axis=1)])
+    cover = float(np.mean(cKDTree(xyz).query(samp, k=1)[0] <= 2.0 * tol))
+    quality = dict(
+        median_cm=med, rms_cm=float(np.sqrt(np.mean(d[inl] ** 2))), p90_cm=float(np.percentile(d, 90)),
+        inlier_fraction=float(inl.mean()), coverage=cover, tolerance_cm=tol, n_points=int(len(xyz)),
+    )
+    t_se, pose_se = standard_errors(lay, y, r, J, nJ, scale)
+    se_off = pose_se.pop("base_px", None)
+    if se_off is not None:
+        pose_se["base_xyz"] = (np.asarray(se_off[0]) * POINT_UNIT_CM).tolist()
+    poseinfo = dict(
+        azimuth_deg=math.degrees(p[0]), inclination_deg=math.degrees(p[1]),
+        roll_deg=math.degrees((p[2] + math.pi) % (2 * math.pi) - math.pi), scale=scale, base_xyz=base_xyz.tolist(),
+    )
+    traits = None
+    if np.all(np.isfinite(world_v)):
+        traits = leaf_traits(world_v, template, joints=world_j)
+    else:
+        messages.append("the fitted shape is not finite")
+    if not med <= tol:
+        messages.append(
+            f"the points are {med:.2g} cm from the fitted leaf (median; tolerance {tol:.2g} cm): the cloud may not be "
+            "this leaf, or the unit or template is wrong"
+        )
+    if not cover >= MIN_COVERAGE:
+        messages.append(f"only {100 * cover:.0f}% of the fitted leaf has points near it (at least {100 * MIN_COVERAGE:.0f}% needed)")
+    solved = code in (0, 1)
+    if not solved:
+        messages.append(f"the solver stopped: {OUTCOMES[code]}")
+    converged = finite and traits is not None and solved and med <= tol and cover >= MIN_COVERAGE
+    n_rows = args.tpl.inside_w.shape[0] + args.targets[0].n_samples
+    rms = float(np.sqrt(np.sum(np.asarray(r)[:n_rows] ** 2))) * POINT_UNIT_CM
+    return FitResult(
+        t=t, t_se=t_se, pose=poseinfo, pose_se=pose_se, residual_px=rms, iou=math.nan, iou_per_view=[],
+        quality=[quality], converged=bool(converged), result=OUTCOMES[code], message="; ".join(messages),
+        steps=int(steps), vertices=world_v, joints=world_j, mesh=template.mesh_with_vertices(world_v), traits=traits,
+        params=y, cost=float(np.asarray(r) @ np.asarray(r)),
+    )

@@ -22,7 +22,7 @@ _EXPORTS = {
     "camera": ('OrthographicCamera', 'PinholeCamera', 'gravity_in_leaf', 'leaf_rotation', 'side_camera', 'top_camera'),
     "collision": ('avoid_self_intersection', 'self_intersections'),
     "constraints": ('apply_constraints', 'constrained_pose', 'constraint_residuals'),
-    "fit": ('FitResult', 'View', 'fit_batch', 'fit_photo', 'fit_series', 'fit_views'),
+    "fit": ('FitResult', 'View', 'fit_batch', 'fit_photo', 'fit_points', 'fit_series', 'fit_views'),
     "images": ('load_image',),
     "kinematics": ('pose',),
     "markers": ('MarkerScale', 'detect_aruco_scale', 'estimate_camera'),
@@ -67,7 +67,7 @@ if TYPE_CHECKING:  # static analysers and IDEs see plain imports
     from .camera import OrthographicCamera as OrthographicCamera, PinholeCamera as PinholeCamera, gravity_in_leaf as gravity_in_leaf, leaf_rotation as leaf_rotation, side_camera as side_camera, top_camera as top_camera
     from .collision import avoid_self_intersection as avoid_self_intersection, self_intersections as self_intersections
     from .constraints import apply_constraints as apply_constraints, constrained_pose as constrained_pose, constraint_residuals as constraint_residuals
-    from .fit import FitResult as FitResult, View as View, fit_batch as fit_batch, fit_photo as fit_photo, fit_series as fit_series, fit_views as fit_views
+    from .fit import FitResult as FitResult, View as View, fit_batch as fit_batch, fit_photo as fit_photo, fit_points as fit_points, fit_series as fit_series, fit_views as fit_views
     from .images import load_image as load_image
     from .kinematics import pose as pose
     from .markers import MarkerScale as MarkerScale, detect_aruco_scale as detect_aruco_scale, estimate_camera as estimate_camera

@@ -10,6 +10,7 @@ construction, ``z`` a low-dimensional profile along each vein plus a per-joint c
   settings and the compiled solver;
 - :mod:`._starts`: starting poses, base pixels and wilting profiles from the silhouettes;
 - :mod:`._fit`: the stage driver and the entry points (one view, several, a series, a batch);
+- :mod:`._points`: the same engine fitted to a 3D point cloud (:func:`fit_points`);
 - :mod:`._result`: :class:`FitResult`, rendering, IoU and the convergence judgement.
 """
 
@@ -20,9 +21,10 @@ from ._fit import fit_series as fit_series
 from ._fit import fit_views as fit_views
 from ._fit import guess_base as guess_base
 from ._fit import photo_view as photo_view
+from ._points import fit_points as fit_points
 from ._result import FitResult as FitResult
 from ._result import fit_quality as fit_quality
 from ._result import iou as iou
 from ._result import render_mask as render_mask
 
-__all__ = ["FitResult", "View", "fit_views", "fit_photo", "fit_series", "fit_batch", "guess_base", "photo_view", "render_mask", "iou", "fit_quality"]
+__all__ = ["FitResult", "View", "fit_views", "fit_photo", "fit_points", "fit_series", "fit_batch", "guess_base", "photo_view", "render_mask", "iou", "fit_quality"]

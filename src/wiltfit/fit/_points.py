@@ -18,6 +18,7 @@ and mirror image, are solved.
 from __future__ import annotations
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -38,9 +39,9 @@ __all__ = ["fit_points", "point_distances", "CLOUD_STAGES", "MAX_MEDIAN_LENGTH",
 import os
 _SW = float(os.environ.get("WF_SCALE_W", "100"))
 CLOUD_STAGES = {
-    "profile": (STAGES["profile"].replace(roll=0.0, scale=_SW), 1.0),
-    "joints": (STAGES["joints"].replace(roll=0.0, scale=_SW), 0.4),
-    "refine": (STAGES["refine"].replace(roll=0.0, scale=_SW), 0.25),
+    "profile": (STAGES["profile"].replace(roll=0.0, scale=_SW), float(os.environ.get("WF_R1", "0.4"))),
+    "joints": (STAGES["joints"].replace(roll=0.0, scale=_SW), float(os.environ.get("WF_R2", "0.25"))),
+    "refine": (STAGES["refine"].replace(roll=0.0, scale=_SW), float(os.environ.get("WF_R3", "0.15"))),
 }
 #: A fit converges when its points' median distance to the mesh is at most this fraction of
 #: the leaf's length (and 1 mm at least) ...
@@ -50,11 +51,11 @@ MIN_MEDIAN_CM = 0.1
 #: into empty space does not; a scan with a hole does).
 MIN_COVERAGE = 0.5
 #: Points of the scoring stage (fewer than the solver's: it only ranks starts).
-SCORE_POINTS = 512
+SCORE_POINTS = int(os.environ.get("WF_SP", "512"))
 #: Inclinations tried about each profile's (deg).
 INCLINE_STEPS = (-15.0, 0.0, 15.0)
 #: Rolls tried in each mirror image (deg).
-ROLLS = (-25.0, 0.0, 25.0)
+ROLLS = (0.0,)
 
 
 def _inliers(xyz: np.ndarray, k: int = 8) -> np.ndarray:
@@ -66,39 +67,73 @@ def _inliers(xyz: np.ndarray, k: int = 8) -> np.ndarray:
     return dk <= 4.0 * np.median(dk) + 1e-12
 
 
-def _far_pair(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The two points farthest apart (on an even subset of at most 1500)."""
+def centreline(xyz: np.ndarray, n: int = 1500) -> np.ndarray:
+    """The cloud's centreline: the longest path through the minimum spanning tree of (an even
+    subset of at most ``n`` of) its points, ``(k, 3)`` in order. For one leaf it runs from one
+    end to the other (up a stem, if there is one, and across the blade); a hole in the scan is
+    crossed by one edge of the tree."""
+    from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree, shortest_path
+    from scipy.spatial import cKDTree
+
     from ..residual import even_subset
 
-    sub = xyz[even_subset(xyz, 1500)] if len(xyz) > 1500 else xyz
-    d2 = np.sum(sub * sub, axis=1)[:, None] + np.sum(sub * sub, axis=1)[None, :] - 2 * sub @ sub.T
-    i, j = np.unravel_index(int(np.argmax(d2)), d2.shape)
-    return sub[i], sub[j]
+    sub = xyz[even_subset(xyz, n)] if len(xyz) > n else xyz
+    k = min(12, len(sub) - 1)
+    tree = cKDTree(sub)
+    d, j = tree.query(sub, k=k + 1)
+    from scipy.sparse import coo_matrix
+
+    rows = np.repeat(np.arange(len(sub)), k)
+    G = coo_matrix((d[:, 1:].ravel() + 1e-12, (rows, j[:, 1:].ravel())), shape=(len(sub),) * 2).tocsr()
+    # a kNN graph may fall apart at a hole: its pieces are joined by their closest pairs
+    from scipy.sparse.csgraph import connected_components
+
+    nc, lab = connected_components(G, directed=False)
+    if nc > 1:
+        extra_r, extra_c, extra_w = [], [], []
+        for c in range(1, nc):
+            a_idx, b_idx = np.flatnonzero(lab == c), np.flatnonzero(lab != c)
+            dd, jj = cKDTree(sub[b_idx]).query(sub[a_idx])
+            i = int(np.argmin(dd))
+            extra_r.append(a_idx[i]), extra_c.append(b_idx[jj[i]]), extra_w.append(dd[i] + 1e-12)
+        G = G + coo_matrix((extra_w, (extra_r, extra_c)), shape=G.shape).tocsr()
+    T = minimum_spanning_tree(G)
+    T = T + T.T
+    d0 = shortest_path(T, directed=False, indices=0)
+    a = int(np.argmax(np.where(np.isfinite(d0), d0, -1)))
+    da, pred = shortest_path(T, directed=False, indices=a, return_predecessors=True)
+    b = int(np.argmax(np.where(np.isfinite(da), da, -1)))
+    path = [b]
+    while path[-1] != a and pred[path[-1]] >= 0:
+        path.append(int(pred[path[-1]]))
+    del breadth_first_order
+    return sub[np.array(path[::-1])]
 
 
-#: Where along the cloud's longest extent, from each end, the base is looked for (a fraction of
-#: the extent): at the end itself, or further in where a stem or petiole reaches beyond the blade.
-BASE_STEPS = (0.0, 0.1, 0.2, 0.3, 0.45)
+#: A stem or petiole has fewer points near it (within ``STEM_RADIUS`` of the leaf's length)
+#: than this fraction of the blade's typical count (the 75th percentile along the centreline).
+STEM_WIDTH = 0.35
+STEM_RADIUS = 0.1
 
 
-def _base_candidates(xyz: np.ndarray, base) -> list[tuple[int, np.ndarray]]:
-    """``(end, point)`` pairs where the base may be: a given base (end 0), else points at
-    ``BASE_STEPS`` along the cloud's longest extent from each of its two ends (0 and 1), each
-    the mean of the points near there."""
+def _base_candidates(xyz: np.ndarray, base, length_cm: float) -> list[tuple[int, np.ndarray]]:
+    """``(end, point)`` pairs where the base may be: a given base (end 0), else, from each end
+    of the cloud's centreline (end 0 and 1), the end itself and where the centreline first
+    enters the blade (a stem or petiole beyond the blade is thin: few points near it)."""
     from scipy.spatial import cKDTree
 
     if base is not None:
         return [(0, np.asarray(base, dtype=float))]
-    a, b = _far_pair(xyz)
+    path = centreline(xyz)
     tree = cKDTree(xyz)
-    D = float(np.linalg.norm(b - a))
+    count = np.array([len(x) for x in tree.query_ball_point(path, STEM_RADIUS * length_cm)])
+    wide = count >= STEM_WIDTH * np.percentile(count, 75)
     out = []
-    for end, (e, o) in enumerate(((a, b), (b, a))):
-        for f in BASE_STEPS:
-            q = e + f * (o - e)
-            q = xyz[tree.query(q)[1]]
-            near = tree.query_ball_point(q, 0.03 * D)
-            out.append((end, xyz[near].mean(axis=0) if len(near) else q))
+    for end, order in enumerate((np.arange(len(path)), np.arange(len(path))[::-1])):
+        out.append((end, path[order[0]]))
+        first = order[np.argmax(wide[order])] if wide.any() else order[0]
+        if first != order[0]:
+            out.append((end, path[first]))
     return out
 
 
@@ -128,10 +163,6 @@ def _starts(xyz, base_list, lay, template, anchor):
     return np.array(Y), keys
 
 
-def _targets_for(xyz, weights, anchor, n):
-    return PointTarget.from_points(xyz, anchor=anchor, weights=weights, n_points=n)
-
-
 def fit_points(
     points,
     template,
@@ -139,8 +170,8 @@ def fit_points(
     base=None,
     weights=None,
     solver: str = "levenberg-marquardt",
-    max_steps: int = 60,
-    n_points: int = 2048,
+    max_steps: int = int(os.environ.get("WF_MS", "60")),
+    n_points: int = int(os.environ.get("WF_NP", "2048")),
 ) -> FitResult:
     """Fit per-joint t and the pose of ``template`` to a 3D point cloud of one leaf.
 
@@ -192,36 +223,39 @@ def fit_points(
         raise WiltfitError(
             f"the cloud is {ext:.3g} cm across and the template {L:.3g} cm long: is the points' unit right?"
         )
-    sol = get_solver(solver, max_steps)
-    sol1 = get_solver(solver, min(max_steps, 30))
+    tol = float(os.environ.get("WF_TOL", "1e-4"))
+    sol = get_solver(solver, max_steps, rtol=tol, atol=tol)
+    sol1 = get_solver(solver, min(max_steps, int(os.environ.get("WF_S1", "30"))), rtol=tol, atol=tol)
     lay = layout_of(template, 1, offset_dim=3)
     good = _inliers(xyz)
     core = xyz[good]
-    bases = _base_candidates(core, base)
+    bases = _base_candidates(core, base, L)
     known = [base is not None]
     y_ref = np.zeros(lay.n_params)
 
-    def args_for(stage_name, anchor, n, w=weights):
+    anchor = bases[0][1] if base is not None else core.mean(axis=0)
+    # the solver's points (an even subset of the cloud), and fewer to rank the starts
+    target = PointTarget.from_points(xyz, anchor=anchor, weights=weights, n_points=n_points)
+    coarse = PointTarget.from_points(xyz, anchor=anchor, weights=weights, n_points=SCORE_POINTS)
+
+    def args_for(stage_name, tg=target):
         stage, robust_cm = CLOUD_STAGES[stage_name]
-        tg = _targets_for(xyz, w, anchor, n)
         return make_args(lay.arrays, [tg], stage, y_ref=y_ref, base_known=known, robust_px=[robust_cm / POINT_UNIT_CM])
 
-    anchor = bases[0][1] if base is not None else core.mean(axis=0)
     # stage 0: every start scored in one call; the best of each end and mirror image go on
     Y, keys = _starts(core, bases, lay, template, anchor)
-    losses = score_starts(sol, Y, args_for("profile", anchor, SCORE_POINTS))
+    losses = score_starts(sol, Y, args_for("profile", coarse))
     keys = [(k[0], k[1], 0, 0, 0) for k in keys]  # diverse in end and mirror image only
     Y0 = Y[pick_diverse(losses, keys, N_TRACKS)]
     steps = 0
-    a1 = args_for("profile", anchor, n_points)
+    a1 = args_for("profile", coarse if os.environ.get("WF_S1C") else target)
     Ys, codes, n, loss, _ = solve_stage(sol1, Y0, a1)
     steps += int(n.sum())
-    best = _pick_end(sol, lay, template, Ys, loss, a1, xyz)
+    best = _pick_end(sol, lay, template, Ys, loss, a1)
     y = Ys[best : best + 1]
-    y, code, n2, _, _ = solve_stage(sol, y, args_for("joints", anchor, n_points))
+    y, code, n2, _, _ = solve_stage(sol, y, args_for("joints"))
     # the last stage without the points far off the leaf (a stem beside the base, outliers)
-    w_fit = _trimmed_weights(sol, lay, template, y[0], a1, xyz, weights)
-    a3 = args_for("refine", anchor, n_points, w_fit)
+    a3 = args_for("refine", _trimmed(sol, lay, template, y[0], a1))
     y, code, n3, l3, (r, J) = solve_stage(sol, y, a3)
     steps += int(n2.sum() + n3.sum())
     return _finish(sol, lay, template, xyz, anchor, y[0], int(code[0]), steps, a3, r[0], J[0])
@@ -243,10 +277,15 @@ def _off_leaf(d: np.ndarray) -> np.ndarray:
     """Points far off the fitted leaf: beyond 4 robust standard deviations (and 2 mm)."""
     med = float(np.median(d))
     sigma = 1.4826 * float(np.median(np.abs(d - med)))
-    return d > max(med + 4.0 * sigma, 0.2)
+    return d > max(med + float(os.environ.get("WF_TRIM", "4")) * sigma, 0.1)
 
 
-def _pick_end(sol, lay, template, Ys, loss, args, xyz) -> int:
+def _target_points(tg: PointTarget) -> tuple[np.ndarray, np.ndarray]:
+    """A target's points back in the cloud's frame, cm, and their weights."""
+    return np.asarray(tg.anchor) + np.asarray(tg.points) * POINT_UNIT_CM, np.asarray(tg.weights)
+
+
+def _pick_end(sol, lay, template, Ys, loss, args) -> int:
     """The track to go on with: of those about as good as the best (``END_COST``), the one with
     the most points off the leaf near its base rather than its tip (a stem, or the petiole and
     the plant it joins, leaves the blade at its base; nothing leaves the tip)."""
@@ -254,46 +293,52 @@ def _pick_end(sol, lay, template, Ys, loss, args, xyz) -> int:
     if not ok.any():
         return 0
     lb = float(np.min(loss[ok]))
-    anchor = np.asarray(args.targets[0].anchor)
+    tg = args.targets[0]
+    pts, w = _target_points(tg)
+    pts = pts[w > 0]
     tip = int(lay.veins[0][-1])
     L = float(template.length_cm)
-    tg = args.targets[0]  # the solver's subset of the points, back in cm
-    sub = anchor + np.asarray(tg.points)[np.asarray(tg.weights) > 0] * POINT_UNIT_CM
     best, best_key = 0, None
     for i in range(len(Ys)):
         if not (ok[i] and loss[i] <= END_COST * lb):
             continue
-        v, j = _placed(sol, args.tpl, Ys[i], anchor, len(template.mesh.vertices))
-        far = _off_leaf(point_distances(sub, v, lay))
-        nb = np.linalg.norm(sub[far] - j[0], axis=1) < 0.3 * L
-        nt = np.linalg.norm(sub[far] - j[tip], axis=1) < 0.3 * L
+        v, j = _placed(sol, args.tpl, Ys[i], np.asarray(tg.anchor), len(template.mesh.vertices))
+        far = pts[_off_leaf(point_distances(pts, v, lay))]
+        nb = np.linalg.norm(far - j[0], axis=1) < 0.3 * L
+        nt = np.linalg.norm(far - j[tip], axis=1) < 0.3 * L
         key = (int(nb.sum()) - int(nt.sum()), -float(loss[i]))
         if best_key is None or key > best_key:
             best, best_key = i, key
     return best
 
 
-def _trimmed_weights(sol, lay, template, y, args, xyz, weights):
-    """Per-point weights for the last stage: 0 for the points far off the leaf fitted so far."""
-    v, _ = _placed(sol, args.tpl, y, np.asarray(args.targets[0].anchor), len(template.mesh.vertices))
-    w = np.ones(len(xyz)) if weights is None else np.asarray(weights, dtype=float).copy()
-    w[_off_leaf(point_distances(xyz, v, lay))] = 0.0
-    return w if w.sum() > 0 else None
+def _trimmed(sol, lay, template, y, args) -> PointTarget:
+    """The target with weight 0 for its points far off the leaf fitted so far."""
+    import equinox as eqx
+
+    tg = args.targets[0]
+    pts, w = _target_points(tg)
+    v, _ = _placed(sol, args.tpl, y, np.asarray(tg.anchor), len(template.mesh.vertices))
+    w = np.where(_off_leaf(point_distances(pts, v, lay)), 0.0, w)
+    if w.sum() <= 0:
+        return tg
+    return eqx.tree_at(lambda t: t.weights, tg, jnp.asarray(w / w.sum()))
 
 
 @jax.jit
 def _distances_chunk(P, verts, faces, vertex_faces, face_valid):
-    cand = nearest_faces(P, verts, vertex_faces, 8)
+    cand = nearest_faces(P, verts, vertex_faces, 2)
     tri = verts[faces]
     d = point_triangle_distance(P[:, None, :], tri[cand])
     d = jnp.where(face_valid[cand], d, jnp.inf)
     return jnp.min(d, axis=1)
 
 
-def point_distances(xyz, vertices, lay, chunk: int = 4096) -> np.ndarray:
+def point_distances(xyz, vertices, lay, chunk: int = 2048) -> np.ndarray:
     """Distance (cm) of every point to a mesh of the layout's faces (vertices padded to its
-    bucket), from the faces around each point's 8 nearest vertices; in fixed-size chunks (one
-    compiled program)."""
+    bucket), from the faces around each point's 2 nearest vertices (exact for points near the
+    leaf; a point far off it may be given a little more than its distance); in fixed-size
+    chunks (one compiled program)."""
     A = lay.arrays
     V = np.asarray(A.vertices).copy()
     V[: len(vertices)] = vertices

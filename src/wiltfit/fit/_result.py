@@ -125,12 +125,13 @@ class FitResult:
     pose_se : dict
         Standard errors of the pose entries (degrees, scale, px); NaN where undetermined.
     residual_px : float
-        Root-mean-square silhouette residual, px.
+        Root-mean-square silhouette residual, px (for a point cloud: of the point residual, cm).
     iou : float
-        Smallest IoU between the rendered fit and a view's silhouette.
+        Smallest IoU between the rendered fit and a view's silhouette (NaN for a point cloud).
     iou_per_view : list of float
     quality : list of dict
-        Per view, :func:`fit_quality`: ``boundary_px``, ``thickness_px``, ``tolerance_px``.
+        Per view, :func:`fit_quality`: ``boundary_px``, ``thickness_px``, ``tolerance_px``; for a
+        point cloud (:func:`wiltfit.fit.fit_points`), one dict of its distances to the points.
     converged : bool
         The solver ended normally (successful, or out of steps) and, in every view, the fitted
         outline lies within the silhouette's tolerance (``boundary_px <= tolerance_px``).
@@ -185,8 +186,9 @@ class FitResult:
 
     @property
     def boundary_px(self) -> float:
-        """The largest outline distance over the views, px (see :func:`fit_quality`)."""
-        return max(q["boundary_px"] for q in self.quality)
+        """The largest outline distance over the views, px (see :func:`fit_quality`); NaN for
+        a fit to a point cloud (no outline)."""
+        return max((q["boundary_px"] for q in self.quality if "boundary_px" in q), default=math.nan)
 
     def as_dict(self) -> dict:
         """JSON-ready summary: plain floats and lists, ``None`` for what is unknown (NaN)."""

@@ -1499,11 +1499,13 @@ def sample_points(
     outliers: float = 0.02,
     stem: bool = True,
     seed: int | None = None,
-) -> np.ndarray:
+    return_labels: bool = False,
+):
     """A synthetic 3D scan of ``case``'s leaf: (n, 3) cm points, area-uniform on the 3D surface,
     Gaussian noise ``noise_cm``, a strip across x (in leaf coordinates) holding ``missing_band`` of
     the leaf's area left empty, a fraction ``outliers`` of uniform outliers in the (10 % enlarged)
-    bounding box and, when ``stem``, 5 % of the points on the stem (a cylinder down from the base)."""
+    bounding box and, when ``stem``, 5 % of the points on the stem (a cylinder down from the base).
+    With ``return_labels``, also each point's source: 0 leaf, 1 stem, 2 outlier."""
     rng = np.random.default_rng(case.seed + 7919 if seed is None else seed)
     V, F, xy = case.vertices_world, case.faces, case.flat_xy
     n_out = int(round(outliers * n))
@@ -1542,7 +1544,9 @@ def sample_points(
         pad = 0.05 * (hi3 - lo3)
         parts.append(rng.uniform(lo3 - pad, hi3 + pad, (n_out, 3)))
     allp = np.concatenate(parts)
-    return allp[rng.permutation(len(allp))]
+    labels = np.concatenate([np.full(len(p_), k) for k, p_ in zip((0, 1, 2) if n_stem else (0, 2), parts)])
+    order = rng.permutation(len(allp))
+    return (allp[order], labels[order]) if return_labels else allp[order]
 
 
 # ----------------------------------------------------------------------------------------------

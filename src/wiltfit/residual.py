@@ -481,8 +481,8 @@ def point_residual(
     samples,
     sample_weights,
     robust: Float[ArrayLike, ""] = 20.0,
-    surface_weight: float = float(__import__("os").environ.get("WF_SURF_W", "1.0")),
-    n_near_vertices: int = int(__import__("os").environ.get("WF_NEAR", "4")),
+    surface_weight: float = 1.0,
+    n_near_vertices: int = 1,
 ) -> Float[Array, " r"]:
     """Residual vector (in ``POINT_UNIT_CM``) between a 3D mesh and a point cloud, both ways.
 

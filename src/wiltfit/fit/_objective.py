@@ -281,11 +281,11 @@ _SOLVER_CACHE: dict = {}
 
 def get_solver(solver="levenberg-marquardt", max_steps: int = 60, *, rtol: float = 1e-4, atol: float = 1e-4) -> Solver:
     """The shared :class:`Solver` for a setting (an optimistix solver instance gets its own; a
-    :class:`Solver` subclass is built as ``solver(max_steps=max_steps)``)."""
+    :class:`Solver` subclass is built as ``solver(max_steps=max_steps, rtol=rtol, atol=atol)``)."""
     if isinstance(solver, type) and issubclass(solver, Solver):
-        key = (solver, int(max_steps))
+        key = (solver, int(max_steps), float(rtol), float(atol))
         if key not in _SOLVER_CACHE:
-            _SOLVER_CACHE[key] = solver(max_steps=max_steps)
+            _SOLVER_CACHE[key] = solver(max_steps=max_steps, rtol=rtol, atol=atol)
         return _SOLVER_CACHE[key]
     key = (solver if isinstance(solver, str) else id(solver), int(max_steps), float(rtol), float(atol))
     if key not in _SOLVER_CACHE:

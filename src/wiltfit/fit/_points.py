@@ -18,7 +18,6 @@ and mirror image, are solved.
 from __future__ import annotations
 
 import math
-import os
 
 import jax
 import jax.numpy as jnp
@@ -36,13 +35,20 @@ __all__ = ["fit_points", "point_distances", "CLOUD_STAGES", "MAX_MEDIAN_LENGTH",
 
 #: The cloud fit's stages: the photo fit's, without a roll prior (a cloud shows the roll, and
 #: a mirror image is a roll of 180°) and with the robust scale (in POINT_UNIT_CM) of each.
-import os
-_SW = float(os.environ.get("WF_SCALE_W", "100"))
+#: The scale prior is stronger than a photo's: a template from a scan has the leaf's size, and
+#: a cloud's scale is exact, while a leaf fitted larger than it is covers a scan's holes and
+#: edges more cheaply than it should.
+CLOUD_SCALE = 100.0
 CLOUD_STAGES = {
-    "profile": (STAGES["profile"].replace(roll=0.0, scale=_SW), float(os.environ.get("WF_R1", "0.4"))),
-    "joints": (STAGES["joints"].replace(roll=0.0, scale=_SW), float(os.environ.get("WF_R2", "0.25"))),
-    "refine": (STAGES["refine"].replace(roll=0.0, scale=_SW), float(os.environ.get("WF_R3", "0.15"))),
+    "profile": (STAGES["profile"].replace(roll=0.0, scale=CLOUD_SCALE), 0.4),
+    "joints": (STAGES["joints"].replace(roll=0.0, scale=CLOUD_SCALE), 0.25),
+    "refine": (STAGES["refine"].replace(roll=0.0, scale=CLOUD_SCALE), 0.15),
 }
+#: The solver's tolerance (optimistix's rtol = atol, on column-scaled parameters) and step
+#: budgets: stage 1 on every track, then each later stage on the best.
+CLOUD_TOL = 1e-3
+STAGE1_STEPS = 20
+STAGE_STEPS = 20
 #: A fit converges when its points' median distance to the mesh is at most this fraction of
 #: the leaf's length (and 1 mm at least) ...
 MAX_MEDIAN_LENGTH = 0.01
@@ -50,8 +56,13 @@ MIN_MEDIAN_CM = 0.1
 #: ... and at least this fraction of the leaf's surface has a point near it (a leaf fitted
 #: into empty space does not; a scan with a hole does).
 MIN_COVERAGE = 0.5
+#: A leaf's cloud (with a stem) is within these multiples of the template's length across.
+MAX_EXTENT_LENGTHS = 4.0
+MIN_EXTENT_LENGTHS = 0.25
 #: Points of the scoring stage (fewer than the solver's: it only ranks starts).
-SCORE_POINTS = int(os.environ.get("WF_SP", "512"))
+SCORE_POINTS = 256
+#: Points the solver fits (a larger cloud is thinned evenly).
+FIT_POINTS = 1024
 #: Inclinations tried about each profile's (deg).
 INCLINE_STEPS = (-15.0, 0.0, 15.0)
 #: Rolls tried in each mirror image (deg).
@@ -170,8 +181,8 @@ def fit_points(
     base=None,
     weights=None,
     solver: str = "levenberg-marquardt",
-    max_steps: int = int(os.environ.get("WF_MS", "60")),
-    n_points: int = int(os.environ.get("WF_NP", "2048")),
+    max_steps: int = STAGE_STEPS,
+    n_points: int = FIT_POINTS,
 ) -> FitResult:
     """Fit per-joint t and the pose of ``template`` to a 3D point cloud of one leaf.
 
@@ -219,13 +230,13 @@ def fit_points(
             raise WiltfitError(f"weights must be one finite number >= 0 per point ({len(xyz)}); got shape {weights.shape}")
     L = float(template.length_cm)
     ext = float(np.linalg.norm(xyz.max(axis=0) - xyz.min(axis=0)))
-    if ext > 20.0 * L or ext < 0.05 * L:
+    if ext > MAX_EXTENT_LENGTHS * L or ext < MIN_EXTENT_LENGTHS * L:
         raise WiltfitError(
-            f"the cloud is {ext:.3g} cm across and the template {L:.3g} cm long: is the points' unit right?"
+            f"the cloud is {ext:.3g} cm across and the template {L:.3g} cm long: is the points' unit right"
+            + (", or is it more than one leaf (pick one with wiltfit.points.select_leaf)?" if ext > L else "?")
         )
-    tol = float(os.environ.get("WF_TOL", "1e-4"))
-    sol = get_solver(solver, max_steps, rtol=tol, atol=tol)
-    sol1 = get_solver(solver, min(max_steps, int(os.environ.get("WF_S1", "30"))), rtol=tol, atol=tol)
+    sol = get_solver(solver, max_steps, rtol=CLOUD_TOL, atol=CLOUD_TOL)
+    sol1 = get_solver(solver, min(max_steps, STAGE1_STEPS), rtol=CLOUD_TOL, atol=CLOUD_TOL)
     lay = layout_of(template, 1, offset_dim=3)
     good = _inliers(xyz)
     core = xyz[good]
@@ -248,14 +259,16 @@ def fit_points(
     keys = [(k[0], k[1], 0, 0, 0) for k in keys]  # diverse in end and mirror image only
     Y0 = Y[pick_diverse(losses, keys, N_TRACKS)]
     steps = 0
-    a1 = args_for("profile", coarse if os.environ.get("WF_S1C") else target)
+    a1 = args_for("profile", coarse)  # stage 1 is coarse too: the later stages refine
     Ys, codes, n, loss, _ = solve_stage(sol1, Y0, a1)
     steps += int(n.sum())
     best = _pick_end(sol, lay, template, Ys, loss, a1)
     y = Ys[best : best + 1]
-    y, code, n2, _, _ = solve_stage(sol, y, args_for("joints"))
-    # the last stage without the points far off the leaf (a stem beside the base, outliers)
-    a3 = args_for("refine", _trimmed(sol, lay, template, y[0], a1))
+    # the later stages without the points far off the leaf (a stem beside the base, outliers),
+    # judged again before the last
+    a2 = args_for("joints", _trimmed(sol, lay, template, y[0], args_for("joints")))
+    y, code, n2, _, _ = solve_stage(sol, y, a2)
+    a3 = args_for("refine", _trimmed(sol, lay, template, y[0], args_for("joints")))
     y, code, n3, l3, (r, J) = solve_stage(sol, y, a3)
     steps += int(n2.sum() + n3.sum())
     return _finish(sol, lay, template, xyz, anchor, y[0], int(code[0]), steps, a3, r[0], J[0])
@@ -274,10 +287,10 @@ def _placed(sol, tpl_arrays, y, anchor, n_vertices: int):
 
 
 def _off_leaf(d: np.ndarray) -> np.ndarray:
-    """Points far off the fitted leaf: beyond 4 robust standard deviations (and 2 mm)."""
+    """Points far off the fitted leaf: beyond 3 robust standard deviations (and 1 mm)."""
     med = float(np.median(d))
     sigma = 1.4826 * float(np.median(np.abs(d - med)))
-    return d > max(med + float(os.environ.get("WF_TRIM", "4")) * sigma, 0.1)
+    return d > max(med + 3.0 * sigma, 0.1)
 
 
 def _target_points(tg: PointTarget) -> tuple[np.ndarray, np.ndarray]:
@@ -313,13 +326,29 @@ def _pick_end(sol, lay, template, Ys, loss, args) -> int:
 
 
 def _trimmed(sol, lay, template, y, args) -> PointTarget:
-    """The target with weight 0 for its points far off the leaf fitted so far."""
+    """The target with weight 0 for its points far off the leaf fitted so far, and for the stem:
+    the points along the line the off-leaf points near the base leave it by (a stem's points
+    right at the base are near the leaf, and would pull the base toward the stem)."""
     import equinox as eqx
 
     tg = args.targets[0]
     pts, w = _target_points(tg)
-    v, _ = _placed(sol, args.tpl, y, np.asarray(tg.anchor), len(template.mesh.vertices))
-    w = np.where(_off_leaf(point_distances(pts, v, lay)), 0.0, w)
+    v, j = _placed(sol, args.tpl, y, np.asarray(tg.anchor), len(template.mesh.vertices))
+    d = point_distances(pts, v, lay)
+    far = _off_leaf(d) & (w > 0)
+    drop = far.copy()
+    b, tip = j[0], j[int(lay.veins[0][-1])]
+    L = float(np.linalg.norm(tip - b))
+    near_b = far & (np.linalg.norm(pts - b, axis=1) < 0.5 * L) & (np.linalg.norm(pts - b, axis=1) < np.linalg.norm(pts - tip, axis=1))
+    if near_b.sum() >= 10:
+        q = pts[near_b] - b
+        u = np.linalg.svd(q - q.mean(axis=0), full_matrices=False)[2][0]
+        u = u if q.mean(axis=0) @ u >= 0 else -u
+        along = (pts - b) @ u
+        off = np.linalg.norm((pts - b) - along[:, None] * u, axis=1)
+        r = float(np.percentile(off[near_b], 90))
+        drop |= (along > 0) & (off <= r)
+    w = np.where(drop, 0.0, w)
     if w.sum() <= 0:
         return tg
     return eqx.tree_at(lambda t: t.weights, tg, jnp.asarray(w / w.sum()))

@@ -1,0 +1,184 @@
+"""wiltfit.fit_points: the photo fit's engine fitted to 3D point clouds.
+
+The clouds come from ``tests/leafgen.py`` (independent of wiltfit: its own outlines, mesh and
+wilting law) with noise, a missing band, outliers and a stem; templates are rebuilt from the
+leaf's flat scan with automatic base and tip, and the base is estimated. Seeds 0-9 were used
+while tuning; the accuracy checks here use 3100-3103 (never looked at while tuning). The larger
+held-out sweep is ``benchmarks/bench_points.py --seeds 3000-3029``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import leafgen
+import wiltfit
+from wiltfit.residual import PointTarget, even_subset, point_residual, point_triangle_distance
+
+
+
+def _brute_point_triangle(p, tri):
+    """Distance of a point to a triangle by dense sampling of the triangle (test-side)."""
+    a, b, c = tri
+    s = np.linspace(0, 1, 201)
+    u, v = np.meshgrid(s, s)
+    keep = u + v <= 1
+    q = a + u[keep, None] * (b - a) + v[keep, None] * (c - a)
+    return float(np.min(np.linalg.norm(q - p, axis=1)))
+
+
+def test_point_triangle_distance_is_the_distance_to_the_triangle():
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        tri = rng.normal(size=(3, 3))
+        p = rng.normal(size=3) * 1.5
+        got = float(point_triangle_distance(jnp.asarray(p), jnp.asarray(tri)))
+        want = _brute_point_triangle(p, tri)
+        # the brute force samples the triangle on a grid: it overestimates by at most a cell
+        cell = max(np.linalg.norm(tri[1] - tri[0]), np.linalg.norm(tri[2] - tri[0])) / 200
+        assert want - 2 * cell <= got <= want + 1e-9
+
+
+def test_point_triangle_distance_inside_is_the_height():
+    tri = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    assert float(point_triangle_distance(jnp.array([0.5, 0.5, 0.3]), jnp.asarray(tri))) == pytest.approx(0.3, abs=1e-6)
+    # beyond an edge: to the edge
+    assert float(point_triangle_distance(jnp.array([1.0, -0.4, 0.3]), jnp.asarray(tri))) == pytest.approx(0.5, abs=1e-6)
+
+
+def test_even_subset_spreads_the_points():
+    rng = np.random.default_rng(0)
+    dense = rng.uniform(0, 1, (9000, 2))  # a dense corner
+    sparse = rng.uniform(0, 10, (1000, 2))
+    xyz = np.c_[np.r_[dense, sparse], np.zeros(10000)]
+    pick = even_subset(xyz, 500)
+    assert len(pick) == 500 and len(np.unique(pick)) == 500
+    # the corner holds 90 % of the points but only its share of the area in the subset
+    assert np.mean(pick < 9000) < 0.2
+
+
+def test_point_target_pads_with_weightless_copies():
+    xyz = np.random.default_rng(0).normal(size=(100, 3))
+    tg = PointTarget.from_points(xyz, anchor=np.zeros(3), n_points=256)
+    w = np.asarray(tg.weights)
+    assert w.shape == (256,) and np.isclose(w.sum(), 1.0) and np.all(w[100:] == 0)
+    big = PointTarget.from_points(np.random.default_rng(1).normal(size=(5000, 3)), anchor=np.ones(3), n_points=256)
+    assert big.points.shape == (256, 3) and np.isclose(float(big.weights.sum()), 1.0)
+
+
+def test_point_residual_gradient_equals_finite_differences():
+    """The per-point derivative rule gives the residual's true Jacobian in the vertices."""
+    rng = np.random.default_rng(3)
+    g = np.stack(np.meshgrid(np.arange(5.0), np.arange(4.0)), -1).reshape(-1, 2)
+    verts = np.c_[g, 0.1 * rng.normal(size=len(g))] * 10
+    faces = []
+    for j in range(3):
+        for i in range(4):
+            a = j * 5 + i
+            faces += [[a, a + 1, a + 6], [a, a + 6, a + 5]]
+    faces = np.array(faces)
+    vf = -np.ones((len(verts), 8), dtype=int)
+    for fi, f in enumerate(faces):
+        for v in f:
+            k = np.flatnonzero(vf[v] < 0)[0]
+            vf[v, k] = fi
+    vf[vf < 0] = 0
+    pts = np.c_[rng.uniform(0, 40, 60), rng.uniform(0, 30, 60), rng.normal(0, 2, 60)]
+    tg = PointTarget.from_points(pts * 0.025, anchor=np.zeros(3), n_points=64)
+    samples_idx = np.arange(len(verts))
+
+    def f(v):
+        v = v.reshape(-1, 3)
+        return point_residual(
+            v, tg, faces=jnp.asarray(faces), vertex_faces=jnp.asarray(vf), face_valid=jnp.ones(len(faces), bool),
+            samples=v[samples_idx], sample_weights=jnp.full(len(verts), 1.0 / len(verts)), robust=5.0,
+        )
+
+    x = jnp.asarray(verts.ravel())
+    J = np.asarray(jax.jacfwd(f)(x))
+    Jr = np.asarray(jax.jacrev(f)(x))
+    h = 1e-5
+    fd = np.stack([(np.asarray(f(x.at[i].add(h))) - np.asarray(f(x.at[i].add(-h)))) / (2 * h) for i in range(x.size)], 1)
+    np.testing.assert_allclose(J, Jr, atol=1e-9)
+    np.testing.assert_allclose(J, fd, atol=1e-5, rtol=1e-4)
+
+
+def test_fit_points_refuses_bad_clouds():
+    tpl = wiltfit.LeafModel.from_preset("cucumber", length_cm=8.0)
+    with pytest.raises(wiltfit.WiltfitError, match="NaN|finite"):
+        wiltfit.fit_points(np.full((100, 3), np.nan), tpl)
+    with pytest.raises(wiltfit.WiltfitError, match="points"):
+        wiltfit.fit_points(np.zeros((0, 3)), tpl)
+    with pytest.raises(wiltfit.WiltfitError, match="unit"):  # a cloud in mm read as cm
+        wiltfit.fit_points(np.random.default_rng(0).uniform(0, 80, (500, 3)) * np.array([1, 1, 0.01]) + 0.0, tpl)
+    with pytest.raises(wiltfit.WiltfitError, match="shape|\\(N, 3\\)"):
+        wiltfit.fit_points(np.zeros((100, 2)), tpl)
+
+
+def _template(case):
+    return wiltfit.LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+
+
+@pytest.fixture(scope="module")
+def flat_fits():
+    """Flat leaves (leafgen, not wilted, turned about +Z, moved), scanned with noise, holes,
+    outliers and a stem; the template rebuilt from the leaf's scan."""
+    out = []
+    for seed in (3200, 3201):
+        case = leafgen.make_flat_case(seed, image_size=(320, 240), px_per_cm=10.0)
+        pts = leafgen.sample_points(case, 20000) + np.array([12.0, -7.0, 30.0])
+        out.append((case, wiltfit.fit_points(pts, _template(case))))
+    return out
+
+
+def test_a_flat_leaf_cloud_comes_back_flat(flat_fits):
+    for case, fit in flat_fits:
+        L = case.truth["length_cm"]
+        assert abs(fit.traits.droop_angle_deg) <= 1.0, fit.traits
+        assert abs(fit.traits.tip_drop_cm) <= 0.01 * L
+        np.testing.assert_allclose(fit.pose["base_xyz"], [12.0, -7.0, 30.0], atol=0.05 * L)
+
+
+@pytest.fixture(scope="module")
+def held_out():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    from bench_points import errors, make_cloud
+
+    rows = []
+    for seed in (3100, 3101, 3102, 3103):
+        case, tpl, pts, labels = make_cloud(seed)
+        fit = wiltfit.fit_points(pts, tpl)
+        rows.append(dict(errors(case, tpl, pts, labels, fit), converged=fit.converged, fit=fit))
+    return rows
+
+
+def test_independent_clouds_give_finite_traits_near_the_truth(held_out):
+    for r in held_out:
+        fit = r["fit"]
+        assert fit.traits is not None and math.isfinite(fit.traits.droop_angle_deg)
+        assert np.all(np.isfinite(fit.vertices))
+        # the leaf and its mesh: most of the leaf's points lie near the fitted surface
+        assert r["rms_over_noise"] < 10.0
+    d = np.abs([r["droop_err_deg"] for r in held_out])
+    assert np.median(d) <= 10.0, d
+
+
+@pytest.mark.xfail(reason="issue 14's targets are not met yet: benchmarks/bench_points.py --seeds 3000-3029 "
+                   "measured droop |error| median 2.6 deg, max 36 deg; see the README's point-cloud table", strict=False)
+def test_independent_clouds_meet_the_targets(held_out):
+    d = np.abs([r["droop_err_deg"] for r in held_out])
+    t = np.abs([r["tip_drop_err"] for r in held_out])
+    v = np.abs([e for r in held_out for e in r["vein_err_deg"].values()])
+    q = np.array([r["rms_over_noise"] for r in held_out])
+    assert np.median(d) <= 0.5 and d.max() <= 2.0
+    assert np.median(t) <= 0.01
+    assert np.median(v) <= 2.0
+    assert q.max() <= 1.5

@@ -7,7 +7,7 @@ What it reads (what ``wiltfit batch`` writes into DIR)::
                           projected_area_ratio, iou, boundary_px, fit_seconds, optionally leaf, time
     DIR/<id>/fit.json     for fitted and not converged rows; its "quality" holds boundary_px and
                           tolerance_px, the comparison that decides convergence
-    DIR/<id>/overlay.png  the fit's overlay figure
+    DIR/<id>/overlay.png  the fit's overlay figure (points.png for a point cloud's row)
     DIR/<id>/leaf.glb     the fitted leaf
 
 What it writes::
@@ -524,11 +524,13 @@ def write_report(folder: str | os.PathLike, *, thumbnail_width: int = 320) -> Pa
             if r.values.get(k) is None and k in q:
                 r.values[k] = q[k]
         r.tolerance_px = q.get("tolerance_px")
-        for key, name in (("overlay", "overlay.png"), ("fit_json", "fit.json"), ("glb", "leaf.glb")):
+        # the fit's figure: a photo's overlay, or a point cloud's points.png
+        figure = next((n for n in ("overlay.png", "points.png") if (r.folder / n).is_file()), "overlay.png")
+        for key, name in (("overlay", figure), ("fit_json", "fit.json"), ("glb", "leaf.glb")):
             if (r.folder / name).is_file():
                 r.links[key] = _link(r.id, name)
         if "overlay" in r.links:
-            r.overlay = r.folder / "overlay.png"
+            r.overlay = r.folder / figure
 
     files = folder / _FILES
     files.mkdir(exist_ok=True)

@@ -1,4 +1,5 @@
-"""Reading and checking a batch manifest: a CSV file, a header line, one row per photo.
+"""Reading and checking a batch manifest: a CSV file, a header line, one row per photo or point
+cloud.
 
 A bad manifest (a missing column, a duplicate id, ...) raises :class:`wiltfit.WiltfitError`; a
 bad cell only makes its row an error row (:attr:`ManifestRow.error`), which the batch records
@@ -24,7 +25,8 @@ from .._errors import WiltfitError
 
 __all__ = [
     "Manifest", "ManifestRow", "TemplateSpec", "read_manifest", "traits_columns",
-    "STATUSES", "PENDING", "TRAITS", "BASE_COLUMNS", "COLUMNS", "RECORD", "ROW_FILES", "TRAITS_CSV",
+    "STATUSES", "PENDING", "TRAITS", "BASE_COLUMNS", "COLUMNS", "RECORD", "ROW_FILES", "POINTS_ROW_FILES",
+    "TRAITS_CSV", "row_files",
 ]
 
 #: The statuses of a row in traits.csv once a batch has finished. While it runs, rows not yet
@@ -33,20 +35,25 @@ STATUSES = ("fitted", "not_converged", "error")
 PENDING = "pending"
 #: Traits columns of traits.csv (units in the names).
 TRAITS = ("tip_drop_cm", "droop_angle_deg", "projected_area_cm2", "projected_area_ratio")
-#: The first columns of traits.csv, always; ``leaf`` and ``time`` follow when the manifest has
-#: them, then the manifest's other columns, carried through.
+#: The first columns of traits.csv, always; ``points`` follows when the manifest has it, then
+#: ``leaf`` and ``time`` when it has them, then the manifest's other columns, carried through.
 BASE_COLUMNS = ("id", "status", "message", *TRAITS, "iou", "boundary_px", "fit_seconds", "photo")
 #: The record of a row, inside its folder.
 RECORD = "row.json"
-#: What a fitted row's folder holds.
+#: What a fitted row's folder holds: a photo's, and a point cloud's.
 ROW_FILES = ("fit.json", "overlay.png", "leaf.glb", RECORD)
+POINTS_ROW_FILES = ("fit.json", "points.png", "leaf.glb", RECORD)
 TRAITS_CSV = "traits.csv"
 
 #: Manifest columns wiltfit reads.
 COLUMNS = (
     "photo", "template", "template_px_per_cm", "template_base", "template_tip", "preset", "length_cm",
     "px_per_cm", "base", "view", "id", "leaf", "time",
+    "points", "points_unit", "base_xyz", "seed_xyz", "label",
 )
+#: The columns of a photo row only, and of a point-cloud row only.
+PHOTO_COLUMNS = ("px_per_cm", "base", "view")
+POINTS_COLUMNS = ("points_unit", "base_xyz", "seed_xyz", "label")
 #: The cells a row's hash covers: everything that changes its fit (not its id, which names the
 #: folder the record lies in, nor the columns carried through).
 _HASHED = tuple(c for c in COLUMNS if c != "id")
@@ -77,6 +84,9 @@ class TemplateSpec:
 class ManifestRow:
     """One manifest row, read and checked.
 
+    A row names a photo (``photo``) or a point cloud (``points``); the attributes of the other
+    kind are None.
+
     Attributes
     ----------
     index : int
@@ -97,6 +107,16 @@ class ManifestRow:
     base : (u, v) or None
         Leaf base pixel in the photo, a hint.
     view : {"side", "top"}
+        The photo's view ("" for a point cloud).
+    points : str or None
+        Absolute path of the point cloud.
+    points_unit : {"mm", "cm", "m"} or None
+        Its coordinates' unit.
+    base_xyz, seed_xyz : (x, y, z) or None
+        Where the leaf base is (a hint) and a point on the leaf (which picks the leaf out of a
+        plant), cm, in the cloud's frame.
+    label : int or None
+        The leaf's label in the cloud.
     error : str
         Why the row cannot be fitted ("" when it can).
     """
@@ -112,6 +132,11 @@ class ManifestRow:
     base: tuple[float, float] | None = None
     view: str = "side"
     error: str = ""
+    points: str | None = None
+    points_unit: str | None = None
+    base_xyz: tuple[float, float, float] | None = None
+    seed_xyz: tuple[float, float, float] | None = None
+    label: int | None = None
 
     def cell(self, name: str) -> str:
         return self.cells.get(name, "")
@@ -119,6 +144,22 @@ class ManifestRow:
     @property
     def leaf(self) -> str:
         return self.cell("leaf")
+
+    @property
+    def is_points(self) -> bool:
+        """Whether the row names a point cloud (its ``points`` cell), not a photo."""
+        return bool(self.cell("points")) and not self.cell("photo")
+
+    @property
+    def source(self) -> str:
+        """The photo's or point cloud's cell, as the manifest has it."""
+        return self.cell("points") if self.is_points else self.cell("photo")
+
+    @property
+    def in_series(self) -> bool:
+        """Whether the row is a frame of its leaf's series: a photo with a ``leaf``. A point
+        cloud is fitted on its own (its ``leaf`` and ``time`` are carried through)."""
+        return bool(self.leaf) and not self.is_points
 
     @property
     def time(self) -> str:
@@ -136,9 +177,10 @@ class Manifest:
         Column names, as in the header (lower case).
     rows : tuple of ManifestRow
     series : dict
-        Leaf name -> indices of its rows that can be fitted, in time order.
+        Leaf name -> indices of its photo rows that can be fitted, in time order.
     series_hash : dict
-        Leaf name -> hash of all its rows (a series is fitted again when any of them changes).
+        Leaf name -> hash of all its photo rows (a series is fitted again when any of them
+        changes).
     """
 
     path: Path
@@ -154,11 +196,16 @@ class Manifest:
 
 
 def traits_columns(manifest: Manifest) -> list[str]:
-    """The columns of ``manifest``'s traits.csv: :data:`BASE_COLUMNS`, then ``leaf`` and
-    ``time`` when the manifest has them, then its other columns."""
+    """The columns of ``manifest``'s traits.csv: :data:`BASE_COLUMNS`, then ``points``,
+    ``leaf`` and ``time`` when the manifest has them, then its other columns."""
     cols = list(BASE_COLUMNS)
-    cols += [c for c in ("leaf", "time") if c in manifest.columns]
+    cols += [c for c in ("points", "leaf", "time") if c in manifest.columns]
     return cols + list(manifest.extra)
+
+
+def row_files(row: ManifestRow) -> tuple[str, ...]:
+    """What the folder of ``row`` holds once fitted (:data:`ROW_FILES` or :data:`POINTS_ROW_FILES`)."""
+    return POINTS_ROW_FILES if row.is_points else ROW_FILES
 
 
 def one_line(e: BaseException | str) -> str:
@@ -170,29 +217,40 @@ def _short_hash(obj) -> str:
 
 
 def read_manifest(path: str | os.PathLike) -> Manifest:
-    """Read and check a manifest: a CSV file, a header line, one row per photo.
+    """Read and check a manifest: a CSV file, a header line, one row per photo or point cloud.
 
     Columns (names in any case; the order does not matter):
 
     ``photo``
         Path of the photo, relative to the manifest's folder (or absolute).
+    ``points``
+        Instead of ``photo`` (a manifest may have both columns, each row fills one): a point
+        cloud of the leaf, a file :func:`wiltfit.read_points` reads (``.ply``, ``.xyz``,
+        ``.txt``, ``.csv``, ``.pts``, ``.las``, ``.laz``), fitted by :func:`wiltfit.fit_points`.
     ``template`` and ``template_px_per_cm``, or ``preset`` and ``length_cm``
         The leaf's template: a flat top-view scan and its scale (px/cm), or a preset
         (``cucumber``, ``watermelon``) and the leaf's length (cm). One pair or the other.
     ``px_per_cm``
-        The photo's scale, px/cm.
+        The photo's scale, px/cm (a manifest with a ``photo`` column has it; empty in a point
+        cloud's row).
     ``template_base``, ``template_tip``, ``base`` (optional)
         Pixels ``"u,v"``: the leaf base and tip in the scan, the leaf base in the photo (found
         when empty).
     ``view`` (optional)
         ``side`` (default) or ``top``.
+    ``points_unit``, ``base_xyz``, ``seed_xyz``, ``label`` (optional; point clouds only)
+        The cloud's unit (``mm``, ``cm`` (default), ``m``); where the leaf base is, a hint
+        ``"x,y,z"`` (cm, in the cloud's frame after its unit is converted); a point ``"x,y,z"``
+        on the leaf and/or the leaf's integer label, which pick it out of a whole-plant cloud
+        (:func:`wiltfit.select_leaf`; without them the whole cloud is the leaf).
     ``id`` (optional)
-        The row's output folder name; by default the photo's file name without its extension,
-        made unique with ``_2``, ``_3``, ...
+        The row's output folder name; by default the photo's (or point cloud's) file name
+        without its extension, made unique with ``_2``, ``_3``, ...
     ``leaf``, ``time`` (optional)
-        Rows of one leaf are a time series, fitted in ``time`` order (numbers, or ISO dates
-        such as ``2024-05-01T14:30``; without a ``time`` column, in manifest order), each frame
-        starting from the previous one's fit.
+        Photo rows of one leaf are a time series, fitted in ``time`` order (numbers, or ISO
+        dates such as ``2024-05-01T14:30``; without a ``time`` column, in manifest order), each
+        frame starting from the previous one's fit. A point cloud's row is fitted on its own;
+        its ``leaf`` and ``time`` are carried through.
 
     Other columns are carried through to traits.csv.
 
@@ -200,9 +258,11 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
     ------
     WiltfitError
         When the manifest itself is bad: a missing or unreadable file, no header, a missing
-        column, both or neither of ``template`` and ``preset``, a duplicate or unusable id, no
-        rows. A bad cell (a number that is not one, a bad pixel or view) is no error here: that
-        row's ``error`` says why, and the batch records it.
+        column, both or neither of ``template`` and ``preset``, a point-cloud column without a
+        ``points`` column (or a photo column without ``photo``), a duplicate or unusable id, no
+        rows. A bad cell (a number that is not one, a bad pixel, point or view, a row with both
+        or neither of a photo and a point cloud) is no error here: that row's ``error`` says
+        why, and the batch records it.
     """
     p = Path(path)
     if not p.is_file():
@@ -276,9 +336,22 @@ def _csv_records(text: str):
 
 def _check_columns(p: Path, names: list[str]) -> None:
     have = set(names)
-    for col in ("photo", "px_per_cm"):
-        if col not in have:
-            raise WiltfitError(f"manifest {p} has no {col!r} column{_did_you_mean(col, names)}")
+    if "photo" not in have and "points" not in have:
+        raise WiltfitError(f"manifest {p} has no 'photo' column (nor 'points', for point clouds){_did_you_mean('photo', names)}")
+    if "photo" in have:
+        if "px_per_cm" not in have:
+            raise WiltfitError(f"manifest {p} has no 'px_per_cm' column{_did_you_mean('px_per_cm', names)}")
+    else:
+        wrong = [c for c in PHOTO_COLUMNS if c in have]
+        if wrong:
+            raise WiltfitError(f"manifest {p}: {wrong[0]!r} goes with 'photo', and the manifest has only point clouds ('points')")
+    if "points" not in have:
+        wrong = [c for c in POINTS_COLUMNS if c in have]
+        if wrong:
+            raise WiltfitError(
+                f"manifest {p}: {wrong[0]!r} goes with 'points' (point clouds), and the manifest has none; "
+                "rename it to carry it through to traits.csv"
+            )
     if ("template" in have) == ("preset" in have):
         what = "both" if "template" in have else "neither"
         raise WiltfitError(
@@ -324,7 +397,7 @@ def _bad_id(rid: str) -> str:
 
 
 def _default_ids(rows: list[ManifestRow], explicit: dict[str, int]) -> list[ManifestRow]:
-    """Rows without an id get their photo's stem, made unique (case-insensitively, so that the
+    """Rows without an id get their photo's (or point cloud's) stem, made unique (case-insensitively, so that the
     folders also differ on a file system that ignores case)."""
     taken = set(explicit)
     counts: dict[str, int] = {}
@@ -333,8 +406,8 @@ def _default_ids(rows: list[ManifestRow], explicit: dict[str, int]) -> list[Mani
         if r.id:
             out.append(r)
             continue
-        photo = r.cell("photo")
-        stem = re.sub(r"[^A-Za-z0-9._-]+", "_", Path(photo.replace("\\", "/")).stem).lstrip(".") or "row"
+        source = r.cell("photo") or r.cell("points")
+        stem = re.sub(r"[^A-Za-z0-9._-]+", "_", Path(source.replace("\\", "/")).stem).lstrip(".") or "row"
         if stem.casefold() == TRAITS_CSV:
             stem = stem + "_"
         k = counts.get(stem.casefold(), 0)
@@ -374,21 +447,73 @@ def _pixel(cells: dict, col: str) -> tuple[float, float] | None:
     return (u, v)
 
 
+def _xyz(cells: dict, col: str) -> tuple[float, float, float] | None:
+    from .._points_input import parse_xyz
+
+    return parse_xyz(cells.get(col, ""), col, form='"x,y,z"')
+
+
+def _label(cells: dict) -> int | None:
+    text = cells.get("label", "")
+    if not text:
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise WiltfitError(f"label must be an integer (the leaf's label in the cloud); got {text!r}") from None
+
+
+def _points_cells(cells: dict, base_dir: Path) -> dict:
+    """A point-cloud row's own fields, checked."""
+    from .._points_input import POINTS_EXTS, is_points_path
+    from ..points import UNITS
+
+    wrong = [c for c in PHOTO_COLUMNS if cells.get(c, "")]
+    if wrong:
+        raise WiltfitError(f"{wrong[0]} goes with a photo, not a point cloud (points)")
+    points = cells["points"]
+    if not is_points_path(points):
+        raise WiltfitError(f"points must be a point-cloud file ({' '.join(POINTS_EXTS)}); got {points!r}")
+    unit = cells.get("points_unit", "") or "cm"
+    if unit not in UNITS:
+        raise WiltfitError(f"points_unit must be one of {', '.join(UNITS)}; got {unit!r}")
+    return dict(
+        points=str(_resolve(points, base_dir)), points_unit=unit, base_xyz=_xyz(cells, "base_xyz"),
+        seed_xyz=_xyz(cells, "seed_xyz"), label=_label(cells), view="",
+    )
+
+
+def _photo_cells(cells: dict, base_dir: Path) -> dict:
+    """A photo row's own fields, checked."""
+    wrong = [c for c in POINTS_COLUMNS if cells.get(c, "")]
+    if wrong:
+        raise WiltfitError(f"{wrong[0]} goes with a point cloud (points), not a photo")
+    photo = cells.get("photo", "")
+    if not photo:
+        raise WiltfitError("photo is empty")
+    view = cells.get("view", "").lower() or "side"
+    if view not in ("side", "top"):
+        raise WiltfitError(f"view must be 'side' or 'top'; got {cells['view']!r}")
+    return dict(
+        photo=str(_resolve(photo, base_dir)), px_per_cm=_number(cells, "px_per_cm", "px/cm"),
+        base=_pixel(cells, "base"), view=view,
+    )
+
+
 def _parse_row(i, line, cells, base_dir: Path, extra_cells: bool, n_cells: int, n_cols: int) -> ManifestRow:
     h = _short_hash([[c, cells[c]] for c in _HASHED if c in cells])
     row = ManifestRow(i, line, cells.get("id", ""), cells, h)
     try:
         if extra_cells:
             raise WiltfitError(f"the row has {n_cells} cells but the header {n_cols} columns")
-        photo = cells.get("photo", "")
-        if not photo:
-            raise WiltfitError("photo is empty")
-        photo_path = str(_resolve(photo, base_dir))
-        px = _number(cells, "px_per_cm", "px/cm")
-        base = _pixel(cells, "base")
-        view = cells.get("view", "").lower() or "side"
-        if view not in ("side", "top"):
-            raise WiltfitError(f"view must be 'side' or 'top'; got {cells['view']!r}")
+        if cells.get("photo", "") and cells.get("points", ""):
+            raise WiltfitError("the row names both a photo and a point cloud (points); give one per row")
+        if "points" in cells and not cells.get("photo", ""):
+            if not cells["points"]:
+                raise WiltfitError("photo and points are empty" if "photo" in cells else "points is empty")
+            own = _points_cells(cells, base_dir)
+        else:
+            own = _photo_cells(cells, base_dir)
         if "template" in cells:
             scan = cells["template"]
             if not scan:
@@ -404,7 +529,7 @@ def _parse_row(i, line, cells, base_dir: Path, extra_cells: bool, n_cells: int, 
             spec = TemplateSpec("preset", name, _number(cells, "length_cm", "cm"), cell=name)
     except WiltfitError as e:
         return replace(row, error=one_line(e))
-    return replace(row, photo=photo_path, template=spec, px_per_cm=px, base=base, view=view)
+    return replace(row, template=spec, **own)
 
 
 def _resolve(cell: str, base_dir: Path) -> Path:
@@ -429,12 +554,12 @@ def _time_key(text: str):
 
 
 def _with_series(m: Manifest) -> Manifest:
-    """Group the rows of each leaf into a series in time order; rows whose time cannot order
-    them become error rows."""
+    """Group the photo rows of each leaf into a series in time order; rows whose time cannot
+    order them become error rows. A point cloud's row is in no series."""
     rows = list(m.rows)
     by_leaf: dict[str, list[int]] = OrderedDict()
     for r in rows:
-        if r.leaf:
+        if r.in_series:
             by_leaf.setdefault(r.leaf, []).append(r.index)
     has_time = "time" in m.columns
     series, hashes = {}, {}

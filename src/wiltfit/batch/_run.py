@@ -358,7 +358,7 @@ def fit_manifest(
     for r in m.rows:
         if not r.error:
             continue
-        series = m.series_hash.get(r.leaf) if r.leaf else None
+        series = m.series_hash.get(r.leaf) if r.in_series else None
         if is_done(on_disk.get(r.id), r, series, opt, None):
             records[r.id] = on_disk[r.id]
         else:
@@ -393,7 +393,9 @@ def fit_manifest(
                         records[r.id] = store(opt, r, make_record(r, "error", f"template: {key}", series=u.series, run=opt.run))
                     bar.update(len(u.rows))
                 else:
-                    todo.append((u, (key, tuple(sorted({r.view for r in u.rows})))))
+                    # one compiled solver per bucket and kind of input (a photo's view, or a cloud)
+                    kinds = tuple(sorted({"points" if r.is_points else r.view for r in u.rows}))
+                    todo.append((u, (key, kinds)))
             chunks = _chunks(todo, chunk_size or (LOCAL_CHUNK if executor.local else None), executor.slots)
             for chunk, result in executor.run(chunks, opt, bar.update):
                 if isinstance(result, BaseException):

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from .._errors import WiltfitError
-from ._manifest import RECORD, ROW_FILES, STATUSES, TRAITS, Manifest, ManifestRow, TemplateSpec, one_line
+from ._manifest import RECORD, STATUSES, TRAITS, Manifest, ManifestRow, TemplateSpec, one_line, row_files
 
 log = logging.getLogger("wiltfit")
 
@@ -29,7 +29,7 @@ class Unit:
     """What is fitted together: one row, or one leaf's series (its rows in time order)."""
 
     rows: tuple[ManifestRow, ...]
-    series: str | None = None  # the series' hash; None for a single photo
+    series: str | None = None  # the series' hash; None for a single photo or point cloud
 
     @property
     def first(self) -> int:
@@ -37,7 +37,7 @@ class Unit:
 
 
 def units_of(m: Manifest) -> list[Unit]:
-    units = [Unit((r,)) for r in m.rows if not r.error and not r.leaf]
+    units = [Unit((r,)) for r in m.rows if not r.error and not r.in_series]
     for leaf, idx in m.series.items():
         if idx:
             units.append(Unit(tuple(m.rows[i] for i in idx), m.series_hash[leaf]))
@@ -64,6 +64,7 @@ def make_record(row: ManifestRow, status: str, message: str, *, series, run: str
         "id": row.id, "line": row.line, "hash": row.hash, "series": series, "status": status, "message": message,
         "traits": None, "iou": None, "boundary_px": None, "fit_seconds": seconds,
         "photo": row.cell("photo"), "leaf": row.leaf or None, "time": row.time or None,
+        **({"input": "points", "points": row.cell("points")} if row.is_points else {}),
         "worker": f"{socket.gethostname()}:{os.getpid()}",
         "finished": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
         "run": run, "wiltfit_version": __version__,
@@ -101,7 +102,7 @@ def is_done(rec: dict | None, row: ManifestRow, series: str | None, opt: Options
         return False
     if status == "error":
         return not opt.retry_errors or rec.get("run") == opt.run
-    return folder is None or all((folder / f).is_file() for f in ROW_FILES)
+    return folder is None or all((folder / f).is_file() for f in row_files(row))
 
 
 def store(opt: Options, row: ManifestRow, rec: dict, write: Callable[[Path], None] | None = None) -> dict:
@@ -214,12 +215,14 @@ def _fit_unit(u: Unit, opt: Options) -> list[dict]:
     except WiltfitError as e:
         return [store(opt, r, make_record(r, "error", f"template: {one_line(e)}", series=u.series, run=opt.run)) for r in u.rows]
     if u.series is None:
+        if u.rows[0].is_points:
+            return [_fit_cloud(u.rows[0], template, opt)]
         return [_fit_single(u.rows[0], template, opt)]
     return _fit_frames(u, template, opt)
 
 
 def _unexpected(e: Exception, row: ManifestRow) -> str:
-    log.debug("row %s (%s) failed", row.id, row.cell("photo"), exc_info=True)
+    log.debug("row %s (%s) failed", row.id, row.source, exc_info=True)
     return f"unexpected {type(e).__name__}: {one_line(e)}"
 
 
@@ -248,6 +251,26 @@ def _fit_single(row: ManifestRow, template, opt: Options) -> dict:
     except Exception as e:  # noqa: BLE001 - one row's failure does not end the batch
         return store(opt, row, make_record(row, "error", _unexpected(e, row), series=None, run=opt.run))
     return _store_fit(opt, row, res, photo, seconds, None)
+
+
+def _fit_cloud(row: ManifestRow, template, opt: Options) -> dict:
+    """A point cloud's row: the leaf read (and picked out of a plant), fitted by
+    :func:`wiltfit.fit_points`."""
+    import wiltfit.fit
+
+    from .._points_input import check_base_xyz, load_leaf_cloud
+
+    try:
+        cloud, n_read = load_leaf_cloud(row.points, unit=row.points_unit, seed_xyz=row.seed_xyz, label=row.label)
+        check_base_xyz(row.base_xyz, cloud, float(template.length_cm), "base_xyz")
+        t0 = time.perf_counter()
+        res = wiltfit.fit.fit_points(cloud, template, base=row.base_xyz, solver=opt.solver)
+        seconds = time.perf_counter() - t0
+    except WiltfitError as e:
+        return store(opt, row, make_record(row, "error", one_line(e), series=None, run=opt.run))
+    except Exception as e:  # noqa: BLE001 - one row's failure does not end the batch
+        return store(opt, row, make_record(row, "error", _unexpected(e, row), series=None, run=opt.run))
+    return _store_fit(opt, row, res, (cloud, n_read), seconds, None)
 
 
 def _fit_frames(u: Unit, template, opt: Options) -> list[dict]:
@@ -284,6 +307,8 @@ def _fit_frames(u: Unit, template, opt: Options) -> list[dict]:
 
 
 def _store_fit(opt: Options, row: ManifestRow, res, photo, seconds: float, series) -> dict:
+    """Record a fitted row and write its folder; ``photo`` is the photo, or for a point cloud
+    ``(cloud, points read)``."""
     if res.traits is None:
         rec = make_record(row, "error", "the fit produced no finite leaf shape", series=series, run=opt.run, res=res, seconds=seconds)
         return store(opt, row, rec)
@@ -294,12 +319,20 @@ def _store_fit(opt: Options, row: ManifestRow, res, photo, seconds: float, serie
         return rec
 
     def write(record_bytes: bytes) -> None:
-        from ..outputs import fit_summary, write_outputs
+        from ..outputs import fit_summary, points_summary, write_outputs
 
-        summary = fit_summary(res, row.cell("photo"), row.view, row.px_per_cm, row.base, row.template.describe(), seconds)
+        source = photo
+        if row.is_points:
+            source, n_read = photo
+            summary = points_summary(
+                res, row.cell("points"), row.points_unit, len(source), row.template.describe(), seconds,
+                n_read=n_read, base_xyz=row.base_xyz, seed_xyz=row.seed_xyz, label=row.label,
+            )
+        else:
+            summary = fit_summary(res, row.cell("photo"), row.view, row.px_per_cm, row.base, row.template.describe(), seconds)
         summary.update(id=row.id, manifest_line=row.line, leaf=row.leaf or None, time=row.time or None)
         write_outputs(
-            Path(opt.out) / row.id, res, photo, summary,
+            Path(opt.out) / row.id, res, source, summary,
             extra={RECORD: record_bytes},
         )
 

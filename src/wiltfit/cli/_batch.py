@@ -1,11 +1,12 @@
-"""``wiltfit batch``: fit every photo of a CSV manifest, resumably, optionally on a Dask cluster.
+"""``wiltfit batch``: fit every photo (or point cloud) of a CSV manifest, resumably, optionally on
+a Dask cluster.
 
 ::
 
     wiltfit batch MANIFEST.csv --out DIR [--workers N | --scheduler tcp://HOST:PORT]
 
-Writes ``DIR/<id>/`` per row (``row.json``, and ``fit.json``, ``overlay.png``, ``leaf.glb`` for
-a fitted row) and ``DIR/traits.csv``, one line per manifest row in manifest order. Exit status
+Writes ``DIR/<id>/`` per row (``row.json``, and ``fit.json``, ``overlay.png`` (``points.png`` for a
+point cloud), ``leaf.glb`` for a fitted row) and ``DIR/traits.csv``, one line per manifest row in manifest order. Exit status
 0 when every row was fitted; 3 when some did not converge or failed (each has its one-line
 reason in traits.csv); 2 with one line on stderr and nothing written when the manifest itself is
 bad. Running the same command again fits only the rows not done yet. See
@@ -49,17 +50,19 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser(
         "batch",
-        help="fit every photo of a CSV manifest: a folder per photo and traits.csv (resumable, Dask)",
+        help="fit every photo or point cloud of a CSV manifest: a folder per row and traits.csv (resumable, Dask)",
         description=(
             "Fit every row of MANIFEST (CSV with a header; columns photo, px_per_cm, and template "
             "with template_px_per_cm or preset with length_cm; optional template_base, "
             "template_tip, base, view, id, leaf, time; paths relative to the manifest's folder). "
-            "Rows of one leaf are fitted as a time series in time order. Writes DIR/<id>/ per row "
+            "A row may name a point cloud in a points column instead of a photo (optional "
+            "points_unit, base_xyz, seed_xyz, label; no px_per_cm). "
+            "Photo rows of one leaf are fitted as a time series in time order. Writes DIR/<id>/ per row "
             "and DIR/traits.csv; a rerun fits only the rows not done yet. Exit status 0 when every "
             "row was fitted, 3 when some were not, 2 when the manifest is bad."
         ),
     )
-    p.add_argument("manifest", metavar="MANIFEST", help="CSV manifest, one row per photo")
+    p.add_argument("manifest", metavar="MANIFEST", help="CSV manifest, one row per photo or point cloud")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (a rerun into it resumes)")
     where = p.add_mutually_exclusive_group()
     where.add_argument(

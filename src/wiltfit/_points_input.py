@@ -13,7 +13,7 @@ from pathlib import Path
 from ._errors import WiltfitError
 from .points import _EXTS
 
-__all__ = ["POINTS_EXTS", "is_points_path", "parse_xyz", "load_leaf_cloud", "check_base_xyz"]
+__all__ = ["POINTS_EXTS", "SIZE_RATIO", "is_points_path", "parse_xyz", "load_leaf_cloud", "check_size", "check_base_xyz"]
 
 #: Extensions of the point-cloud files :func:`wiltfit.read_points` reads (lower case).
 POINTS_EXTS = _EXTS
@@ -53,6 +53,34 @@ def load_leaf_cloud(path, *, unit: str = "cm", seed_xyz=None, label: int | None 
         except WiltfitError as e:
             raise WiltfitError(f"point file {str(path)!r}: {e}") from None
     return cloud, n_read
+
+
+#: A leaf's cloud is refused when its size (the diagonal of the box between the 1st and 99th
+#: percentiles of each coordinate, so that a few stray points do not count) is less than the leaf's
+#: length over this, or more than this times it: a single leaf, wilted or flat, with a stem or
+#: parts of its neighbours, lies well inside; a cloud read in the wrong unit (10x off) does not.
+SIZE_RATIO = 4.0
+
+
+def check_size(cloud, length_cm: float, unit: str, unit_name: str = "--points-unit", pick: str = "--seed-xyz or --label") -> None:
+    """Refuse a cloud far smaller or larger than the leaf's length: the wrong unit, or (larger)
+    a whole plant from which no leaf was picked."""
+    import numpy as np
+
+    from .points import UNITS
+
+    lo, hi = np.percentile(cloud.xyz, [1.0, 99.0], axis=0)
+    size = float(np.linalg.norm(hi - lo))
+    if length_cm / SIZE_RATIO <= size <= SIZE_RATIO * length_cm:
+        return
+    f = UNITS[unit]
+    others = ", ".join(f"in {u!r} {size / f * g:.3g} cm" for u, g in UNITS.items() if u != unit)
+    why = f"is the {unit_name} right? ({others})"
+    if size > SIZE_RATIO * length_cm:
+        why += f", or is it a plant, to pick the leaf from with {pick}?"
+    raise WiltfitError(
+        f"the cloud is {size:.3g} cm across (read in {unit!r}) and the leaf {length_cm:.3g} cm long: {why}"
+    )
 
 
 def check_base_xyz(base_xyz, cloud, length_cm: float, name: str = "--base-xyz") -> None:

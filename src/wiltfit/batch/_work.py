@@ -258,10 +258,11 @@ def _fit_cloud(row: ManifestRow, template, opt: Options) -> dict:
     :func:`wiltfit.fit_points`."""
     import wiltfit.fit
 
-    from .._points_input import check_base_xyz, load_leaf_cloud
+    from .._points_input import check_base_xyz, check_size, load_leaf_cloud
 
     try:
         cloud, n_read = load_leaf_cloud(row.points, unit=row.points_unit, seed_xyz=row.seed_xyz, label=row.label)
+        check_size(cloud, float(template.length_cm), row.points_unit, "points_unit", "seed_xyz or label")
         check_base_xyz(row.base_xyz, cloud, float(template.length_cm), "base_xyz")
         t0 = time.perf_counter()
         res = wiltfit.fit.fit_points(cloud, template, base=row.base_xyz, solver=opt.solver)

@@ -204,6 +204,22 @@ _PHOTO_ONLY = (("px_per_cm", "--px-per-cm"), ("base", "--base"), ("view", "--vie
 _POINTS_ONLY = (("points_unit", "--points-unit"), ("base_xyz", "--base-xyz"), ("seed_xyz", "--seed-xyz"), ("label", "--label"))
 
 
+def _not_an_image_hint(paths) -> str:
+    """For a PHOTO whose extension is no image format: the words that say it was taken for a
+    photo, and what a point cloud's file is called ("" otherwise)."""
+    from pathlib import Path
+
+    from PIL import Image
+
+    from .._points_input import POINTS_EXTS
+
+    known = Image.registered_extensions()
+    odd = [p for p in paths if Path(p).suffix.lower() not in known]
+    if not odd:
+        return ""
+    return f"; {odd[0]} is taken for a photo (a point cloud is a {', '.join(POINTS_EXTS)} file)"
+
+
 def run(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
@@ -226,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
             raise WiltfitError(f"{flag} goes with a point cloud (.ply, .xyz, .txt, .csv, .pts, .las, .laz), not a photo")
     targs = _template_args(args)
     if args.px_per_cm is None:
-        raise WiltfitError("--px-per-cm is required for a photo (its scale, px/cm)")
+        raise WiltfitError("--px-per-cm is required for a photo (its scale, px/cm)" + _not_an_image_hint(args.photo))
     px = check_positive(args.px_per_cm, "--px-per-cm")
     base = _pixel(args.base, "--base")
     args.view = args.view or "side"
@@ -236,7 +252,10 @@ def run(args: argparse.Namespace) -> int:
 
     from ..images import load_image
 
-    photos = [load_image(p) for p in paths]
+    try:
+        photos = [load_image(p) for p in paths]
+    except WiltfitError as e:
+        raise WiltfitError(f"{e}{_not_an_image_hint(args.photo)}") from None
     for pth, im in zip(paths, photos):
         H, W = im.shape[:2]
         if base is not None and not (0 <= base[0] < W and 0 <= base[1] < H):
@@ -281,7 +300,7 @@ def _run_points(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .._errors import WiltfitError
-    from .._points_input import check_base_xyz, load_leaf_cloud, parse_xyz
+    from .._points_input import check_base_xyz, check_size, load_leaf_cloud, parse_xyz
 
     given = [flag for attr, flag in _PHOTO_ONLY if getattr(args, attr, None) is not None]
     if given:
@@ -304,6 +323,7 @@ def _run_points(args: argparse.Namespace) -> int:
     from ..fit import fit_points
 
     template, template_desc = _build_template(args, targs, scan)
+    check_size(cloud, float(template.length_cm), unit)
     check_base_xyz(base_xyz, cloud, float(template.length_cm))
 
     t0 = time.perf_counter()

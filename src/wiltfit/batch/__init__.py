@@ -1,12 +1,14 @@
-"""Fitting a manifest of photos: resumable, in this process or on a Dask cluster.
+"""Fitting a manifest of photos (and point clouds): resumable, in this process or on a Dask cluster.
 
-A *manifest* is a CSV file with a header line and one row per photo (:func:`read_manifest`).
-:func:`fit_manifest` fits every row and, given an output folder ``DIR``, writes
+A *manifest* is a CSV file with a header line and one row per photo or point cloud
+(:func:`read_manifest`). :func:`fit_manifest` fits every row (a photo with
+:func:`wiltfit.fit_photo`, a cloud with :func:`wiltfit.fit_points`) and, given an output folder
+``DIR``, writes
 
 - ``DIR/<id>/`` for each row, built under a temporary name and renamed into place (so it is
   complete or absent): ``row.json``, the row's record (status, message, traits, a hash of the
   manifest row, ...), and for a row that was fitted, converged or not, ``fit.json``,
-  ``overlay.png`` and ``leaf.glb`` as ``wiltfit fit`` writes them;
+  ``overlay.png`` (``points.png`` for a cloud) and ``leaf.glb`` as ``wiltfit fit`` writes them;
 - ``DIR/traits.csv``: one line per manifest row, in manifest order (:func:`traits_columns`),
   rewritten atomically as chunks finish and at the end.
 
@@ -17,7 +19,7 @@ not retried unless their row changed or ``retry_errors=True``. A DIR that holds 
 rows of this manifest (another manifest's results) is refused.
 
 **Work.** Rows are grouped by their template's size bucket (the padded array shapes that one
-compiled solver serves, :mod:`wiltfit.fit._template`) and view, and cut into chunks of one
+compiled solver serves, :mod:`wiltfit.fit._template`) and view (or point cloud), and cut into chunks of one
 bucket, the rows of one leaf's series always together: a worker compiles a bucket's solver once
 (or loads it from the persistent compilation cache) and fits every row of its chunks with it.
 Chunks run in this process (``workers=1``), on a ``distributed.LocalCluster`` of ``workers``

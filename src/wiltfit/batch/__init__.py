@@ -19,13 +19,13 @@ not retried unless their row changed or ``retry_errors=True``. A DIR that holds 
 rows of this manifest (another manifest's results) is refused.
 
 **Work.** Rows are grouped by their template's size bucket (the padded array shapes that one
-compiled solver serves, :mod:`wiltfit.fit._template`) and view (or point cloud), and cut into chunks of one
-bucket, the rows of one leaf's series always together: a worker compiles a bucket's solver once
-(or loads it from the persistent compilation cache) and fits every row of its chunks with it.
-Chunks run in this process (``workers=1``), on a ``distributed.LocalCluster`` of ``workers``
-processes, or on an existing cluster (``scheduler=``). Workers write the row folders into DIR
-directly; a chunk that runs again (its worker died) skips the rows already recorded, so no row
-is written twice and none half.
+compiled solver serves, :mod:`wiltfit.fit._template`) and view (or point cloud), and cut into
+chunks of one bucket, the rows of one leaf's series always together: a worker compiles a
+bucket's solver once (or loads it from the persistent compilation cache) and fits every row of
+its chunks with it. Chunks run in this process (``workers=1``), on a
+``distributed.LocalCluster`` of ``workers`` processes, or on an existing cluster
+(``scheduler=``). Workers write the row folders into DIR directly; a chunk that runs again (its
+worker died) skips the rows already recorded, so no row is written twice and none half.
 """
 
 

@@ -262,7 +262,7 @@ def fit_points(
     a1 = args_for("profile", coarse)  # stage 1 is coarse too: the later stages refine
     Ys, codes, n, loss, _ = solve_stage(sol1, Y0, a1)
     steps += int(n.sum())
-    best = _pick_end(sol, lay, template, Ys, loss, a1)
+    best = _pick_end(sol, lay, template, Ys, loss, args_for("joints"))
     y = Ys[best : best + 1]
     # the later stages without the points far off the leaf (a stem beside the base, outliers),
     # judged again before the last
@@ -276,7 +276,7 @@ def fit_points(
 
 #: Tracks whose stage-1 cost is within this factor of the best explain the points about as well:
 #: among them the one with the stem at its base wins.
-END_COST = 1.5
+END_COST = 3.0
 
 
 def _placed(sol, tpl_arrays, y, anchor, n_vertices: int):
@@ -300,8 +300,9 @@ def _target_points(tg: PointTarget) -> tuple[np.ndarray, np.ndarray]:
 
 def _pick_end(sol, lay, template, Ys, loss, args) -> int:
     """The track to go on with: of those about as good as the best (``END_COST``), the one with
-    the most points off the leaf near its base rather than its tip (a stem, or the petiole and
-    the plant it joins, leaves the blade at its base; nothing leaves the tip)."""
+    the most points off the leaf nearer its base than its tip (a stem, or the petiole and the
+    plant it joins, leaves the blade at its base; nothing leaves the tip; scattered outliers
+    fall on both sides alike)."""
     ok = np.isfinite(loss)
     if not ok.any():
         return 0
@@ -310,16 +311,14 @@ def _pick_end(sol, lay, template, Ys, loss, args) -> int:
     pts, w = _target_points(tg)
     pts = pts[w > 0]
     tip = int(lay.veins[0][-1])
-    L = float(template.length_cm)
     best, best_key = 0, None
     for i in range(len(Ys)):
         if not (ok[i] and loss[i] <= END_COST * lb):
             continue
         v, j = _placed(sol, args.tpl, Ys[i], np.asarray(tg.anchor), len(template.mesh.vertices))
         far = pts[_off_leaf(point_distances(pts, v, lay))]
-        nb = np.linalg.norm(far - j[0], axis=1) < 0.3 * L
-        nt = np.linalg.norm(far - j[tip], axis=1) < 0.3 * L
-        key = (int(nb.sum()) - int(nt.sum()), -float(loss[i]))
+        nb = np.linalg.norm(far - j[0], axis=1) < np.linalg.norm(far - j[tip], axis=1)
+        key = (int(nb.sum()) - int((~nb).sum()), -float(loss[i]))
         if best_key is None or key > best_key:
             best, best_key = i, key
     return best

@@ -171,8 +171,10 @@ def test_independent_clouds_give_finite_traits_near_the_truth(held_out):
     assert np.median(d) <= 10.0, d
 
 
-@pytest.mark.xfail(reason="issue 14's targets are not met yet: benchmarks/bench_points.py --seeds 3000-3029 "
-                   "measured droop |error| median 2.6 deg, max 36 deg; see the README's point-cloud table", strict=False)
+@pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 4000-4029 "
+                   "measured droop |error| median 1.8 deg, p90 12 deg, max 119 deg (base and tip swapped); tip drop "
+                   "median 3.8 % of the length; vein droop median 7.1 deg; RMS 2.1x the noise (median), 13.6x (max)",
+                   strict=False)
 def test_independent_clouds_meet_the_targets(held_out):
     d = np.abs([r["droop_err_deg"] for r in held_out])
     t = np.abs([r["tip_drop_err"] for r in held_out])

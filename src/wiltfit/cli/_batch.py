@@ -102,10 +102,12 @@ def run(args: argparse.Namespace) -> int:
     from ..batch import fit_manifest
 
     quiet = bool(getattr(args, "quiet", False))
+    root = logging.getLogger()
+    level = root.level  # restored at the end: the command may run inside a longer process
     if quiet:
-        logging.getLogger().setLevel(logging.ERROR)
+        root.setLevel(logging.ERROR)
     quiet_dask = _QuietDask()
-    handlers = list(logging.getLogger().handlers)
+    handlers = list(root.handlers)
     for h in handlers:
         h.addFilter(quiet_dask)
     try:
@@ -118,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for h in handlers:
             h.removeFilter(quiet_dask)
+        root.setLevel(level)
     for status, what in (("error", "error"), ("not_converged", "not converged")):
         bad = df[df["status"] == status]
         for _, r in bad.head(SHOW_ROWS).iterrows():

@@ -7,12 +7,18 @@ to the nearest leaf triangle, each leaf sample to the nearest point). The same c
 Levenberg–Marquardt solve, stages and scoring as the photo fit run it
 (:mod:`wiltfit.fit._objective`).
 
-Where it starts. Nothing from the truth: the base is one end of the cloud's longest extent (or
-near ``base``, a hint), the azimuth points from it to the farthest part of the cloud, and every
-start wilts by one of the photo fit's profiles with the inclination that puts its chord on the
-cloud's (a bend of total angle θ turns the chord θ/2 below the base's tangent), in both mirror
-images and three rolls. All are scored in one vectorised call; the best few, kept apart in base
-and mirror image, are solved.
+Where it starts. Nothing from the truth: the base is one end of the cloud's centreline (the
+longest path through its minimum spanning tree), or where that line first enters the blade (a
+stem or petiole beyond the blade is thin), or near ``base``, a hint; the azimuth points from it
+to the farthest part of the cloud, and every start wilts by one of the photo fit's profiles with
+the inclination that puts its chord on the cloud's (a bend of total angle θ turns the chord θ/2
+below the base's tangent), in both mirror images. All are scored in one vectorised call; the
+best of each end and mirror image go through stage 1 together.
+
+Which end is the base. Of the tracks about as good as the best, the one with more points off
+the leaf nearer its base than its tip: a stem (or the petiole and the plant) leaves a leaf at
+its base. The later stages drop the points far off the leaf and the stem's points along the
+line they leave the base by (those right at the base would pull it toward the stem).
 """
 
 from __future__ import annotations
@@ -65,8 +71,6 @@ SCORE_POINTS = 256
 FIT_POINTS = 1024
 #: Inclinations tried about each profile's (deg).
 INCLINE_STEPS = (-15.0, 0.0, 15.0)
-#: Rolls tried in each mirror image (deg).
-ROLLS = (0.0,)
 
 
 def _inliers(xyz: np.ndarray, k: int = 8) -> np.ndarray:
@@ -149,7 +153,7 @@ def _base_candidates(xyz: np.ndarray, base, length_cm: float) -> list[tuple[int,
 
 
 def _starts(xyz, base_list, lay, template, anchor):
-    """Starting parameter vectors and keys ``(end, mirror, roll, inclination, profile)``: per
+    """Starting parameter vectors and keys ``(end, mirror, 0, inclination, profile)``: per
     base, profile, inclination and mirror image, posed so that the start's chord points at the
     far end of the cloud."""
     profs = profiles(lay, template)
@@ -166,11 +170,9 @@ def _starts(xyz, base_list, lay, template, anchor):
         for j, coef in enumerate(profs):
             for ii, dinc in enumerate(INCLINE_STEPS):
                 inc = math.radians(-chord_down + turns[j] + dinc)
-                for mirror in (0, 1):
-                    for ir, roll in enumerate(ROLLS):
-                        rl = math.radians(roll + 180.0 * mirror)
-                        Y.append(lay.pack(az, inc, rl, 0.0, off, coef, np.zeros(lay.n_joints)))
-                        keys.append((end, mirror, ir, ii, j))
+                for mirror in (0, 1):  # the other mirror image is the leaf rolled over
+                    Y.append(lay.pack(az, inc, math.pi * mirror, 0.0, off, coef, np.zeros(lay.n_joints)))
+                    keys.append((end, mirror, 0, ii, j))
     return np.array(Y), keys
 
 

@@ -184,3 +184,25 @@ def test_independent_clouds_meet_the_targets(held_out):
     assert np.median(t) <= 0.01
     assert np.median(v) <= 2.0
     assert q.max() <= 1.5
+
+
+def test_a_cloud_that_does_not_show_its_base_is_not_fitted_the_wrong_way_round_unflagged():
+    """Without a stem, a nearly symmetric leaf fits about as well either way round: the fit
+    either gets the droop right or says it did not converge (and why)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    from bench_points import make_cloud
+
+    for seed in (3104, 3105):
+        case, tpl, _, _ = make_cloud(seed)
+        pts = leafgen.sample_points(case, 20000, stem=False)
+        fit = wiltfit.fit_points(pts, tpl)
+        err = abs(fit.traits.droop_angle_deg - case.truth["droop_angle_deg"])
+        assert err <= 5.0 or not fit.converged, (seed, err, fit.message)
+        if not fit.converged:
+            assert fit.message
+        # a given base decides the ends
+        hinted = wiltfit.fit_points(pts, tpl, base=np.zeros(3))
+        assert "ambiguous" not in hinted.message

@@ -264,7 +264,9 @@ def fit_points(
     a1 = args_for("profile", coarse)  # stage 1 is coarse too: the later stages refine
     Ys, codes, n, loss, _ = solve_stage(sol1, Y0, a1)
     steps += int(n.sum())
-    best = _pick_end(sol, lay, template, Ys, loss, args_for("joints"))
+    best, undecided = _pick_end(sol, lay, template, Ys, loss, args_for("joints"))
+    if base is not None:
+        undecided = ""  # a given base decides
     y = Ys[best : best + 1]
     # the later stages without the points far off the leaf (a stem beside the base, outliers),
     # judged again before the last
@@ -273,12 +275,20 @@ def fit_points(
     a3 = args_for("refine", _trimmed(sol, lay, template, y[0], args_for("joints")))
     y, code, n3, l3, (r, J) = solve_stage(sol, y, a3)
     steps += int(n2.sum() + n3.sum())
-    return _finish(sol, lay, template, xyz, anchor, y[0], int(code[0]), steps, a3, r[0], J[0])
+    res = _finish(sol, lay, template, xyz, anchor, y[0], int(code[0]), steps, a3, r[0], J[0])
+    if undecided:
+        res.converged = False
+        res.message = "; ".join(m for m in (res.message, undecided) if m)
+    return res
 
 
 #: Tracks whose stage-1 cost is within this factor of the best explain the points about as well:
 #: among them the one with the stem at its base wins.
 END_COST = 3.0
+#: A track the other way round within this factor of the cost leaves the ends undecided, unless
+#: the winner has more off-leaf points at its base by this fraction of the points (a stem).
+RIVAL_COST = 1.25
+STEM_MARGIN = 0.02
 
 
 def _placed(sol, tpl_arrays, y, anchor, n_vertices: int):
@@ -300,30 +310,41 @@ def _target_points(tg: PointTarget) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(tg.anchor) + np.asarray(tg.points) * POINT_UNIT_CM, np.asarray(tg.weights)
 
 
-def _pick_end(sol, lay, template, Ys, loss, args) -> int:
-    """The track to go on with: of those about as good as the best (``END_COST``), the one with
-    the most points off the leaf nearer its base than its tip (a stem, or the petiole and the
-    plant it joins, leaves the blade at its base; nothing leaves the tip; scattered outliers
-    fall on both sides alike)."""
+def _pick_end(sol, lay, template, Ys, loss, args) -> tuple[int, str]:
+    """The track to go on with, and why the cloud leaves its ends undecided ("" when it does
+    not).
+
+    Of the tracks about as good as the best (``END_COST``), the one with the most points off the
+    leaf nearer its base than its tip wins (a stem, or the petiole and the plant it joins,
+    leaves the blade at its base; nothing leaves the tip; scattered outliers fall on both sides
+    alike). Undecided: a track with base and tip the other way round costs about as much
+    (``RIVAL_COST``) and has about as many off-leaf points at its base (``STEM_MARGIN``)."""
     ok = np.isfinite(loss)
     if not ok.any():
-        return 0
+        return 0, ""
     lb = float(np.min(loss[ok]))
     tg = args.targets[0]
     pts, w = _target_points(tg)
     pts = pts[w > 0]
     tip = int(lay.veins[0][-1])
-    best, best_key = 0, None
+    L = float(template.length_cm)
+    info = {}
     for i in range(len(Ys)):
         if not (ok[i] and loss[i] <= END_COST * lb):
             continue
         v, j = _placed(sol, args.tpl, Ys[i], np.asarray(tg.anchor), len(template.mesh.vertices))
         far = pts[_off_leaf(point_distances(pts, v, lay))]
         nb = np.linalg.norm(far - j[0], axis=1) < np.linalg.norm(far - j[tip], axis=1)
-        key = (int(nb.sum()) - int((~nb).sum()), -float(loss[i]))
-        if best_key is None or key > best_key:
-            best, best_key = i, key
-    return best
+        info[i] = ((int(nb.sum()) - int((~nb).sum()), -float(loss[i])), j[0])
+    best = max(info, key=lambda i: info[i][0])
+    (stem_b, neg_b), base_b = info[best]
+    margin = max(STEM_MARGIN * len(pts), 5)
+    for i, ((stem_i, neg_i), base_i) in info.items():
+        swapped = np.linalg.norm(base_i - base_b) > 0.5 * L
+        if swapped and -neg_i <= RIVAL_COST * -neg_b and stem_b - stem_i < margin:
+            return best, ("ambiguous: the leaf fits the points about as well with base and tip swapped "
+                          f"(cost {-neg_i:.3g} vs {-neg_b:.3g}), and no stem shows which end is the base: give it (base=, or --base-xyz)")
+    return best, ""
 
 
 def _trimmed(sol, lay, template, y, args) -> PointTarget:

@@ -301,12 +301,15 @@ def find_base_tip(
             if None not in turn and max(turn) >= _CURLED_DEG and max(turn) - min(turn) >= _CURL_MARGIN_DEG:
                 decided = int(np.argmin(turn))
                 info["rule"] = "curled tip"
-        if decided is None:
+        stalk_end = _petiole_end(mask) if decided is None else None
+        if stalk_end is not None:
+            info["rule"] = "petiole"
+        elif decided is None:
             area = [np.count_nonzero(s > hi - 0.25 * length), np.count_nonzero(s < lo + 0.25 * length)]
             info["end_area"] = area
             decided = int(np.argmax(area))
             info["rule"] = "blunt"
-        base_end = ends[decided]
+        base_end = ends[decided] if stalk_end is None else stalk_end
 
     # Cut the petiole off: the thin part of the leaf at the base end.
     edt = ndimage.distance_transform_edt(mask)
@@ -352,6 +355,43 @@ def find_base_tip(
     info["petiole"] = petiole
     info["blade"] = blade
     return base, tip, info
+
+
+#: A petiole is a stalk with nearly parallel sides: its area at least this fraction of its
+#: length times its width (a tapering tip or lobe is about half).
+_PETIOLE_FILL = 0.7
+
+
+def _petiole_end(mask: np.ndarray):
+    """The free end of the leaf's one petiole, if it has exactly one: a thin part (what an
+    opening at a tenth of the blade's width removes) at least as long as it is wide beyond the
+    blade, with nearly parallel sides (``_PETIOLE_FILL``) and under a tenth of the leaf's area.
+    Tapering tips and lobes are not stalks; two stalks (a petiole and a drip tip) do not decide."""
+    from scipy import ndimage
+
+    edt = ndimage.distance_transform_edt(mask)
+    r = max(2, int(round(0.1 * float(edt.max()))))
+    pad = r + 1
+    opened = ndimage.binary_opening(np.pad(mask, pad), structure=_disk(r))[pad:-pad, pad:-pad]
+    if not opened.any():
+        return None
+    thin = mask & ~opened
+    lab, n = ndimage.label(thin)
+    beyond = ndimage.distance_transform_edt(~opened)
+    total = int(mask.sum())
+    found = []
+    for k in range(1, n + 1):
+        part = lab == k
+        area = int(part.sum())
+        if area >= 0.1 * total or area < 4:
+            continue
+        reach = float(beyond[part].max())
+        width = 2.0 * float(edt[part].max())
+        if reach >= width and area >= _PETIOLE_FILL * reach * width:
+            v, u = np.nonzero(part)
+            i = int(np.argmax(beyond[v, u]))
+            found.append(np.array([float(u[i]), float(v[i])]))
+    return found[0] if len(found) == 1 else None
 
 
 def _axis_exit(contour: np.ndarray, c: np.ndarray, d: np.ndarray, base: np.ndarray) -> np.ndarray:

@@ -83,11 +83,11 @@ def _inliers(xyz: np.ndarray, k: int = 8) -> np.ndarray:
 
 
 def centreline(xyz: np.ndarray, n: int = 1500) -> np.ndarray:
-    """The cloud's centreline: the longest path through the minimum spanning tree of (an even
-    subset of at most ``n`` of) its points, ``(k, 3)`` in order. For one leaf it runs from one
-    end to the other (up a stem, if there is one, and across the blade); a hole in the scan is
-    crossed by one edge of the tree."""
-    from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree, shortest_path
+    """The cloud's centreline: the path through the minimum spanning tree of (an even subset of
+    at most ``n`` of) its points between the two points farthest apart, ``(k, 3)`` in order. For
+    one leaf it runs from one end to the other (up a stem, if there is one, and across the
+    blade); a hole in the scan is crossed by one edge of the tree."""
+    from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
     from scipy.spatial import cKDTree
 
     from ..residual import even_subset
@@ -114,14 +114,15 @@ def centreline(xyz: np.ndarray, n: int = 1500) -> np.ndarray:
         G = G + coo_matrix((extra_w, (extra_r, extra_c)), shape=G.shape).tocsr()
     T = minimum_spanning_tree(G)
     T = T + T.T
-    d0 = shortest_path(T, directed=False, indices=0)
-    a = int(np.argmax(np.where(np.isfinite(d0), d0, -1)))
-    da, pred = shortest_path(T, directed=False, indices=a, return_predecessors=True)
-    b = int(np.argmax(np.where(np.isfinite(da), da, -1)))
+    # the ends: the two points farthest apart (the tree's own longest path wanders over the
+    # blade and may end inside it); the line: the tree's path between them
+    sq = np.sum(sub * sub, axis=1)
+    a, b = np.unravel_index(int(np.argmax(sq[:, None] + sq[None, :] - 2.0 * sub @ sub.T)), (len(sub),) * 2)
+    a, b = int(a), int(b)
+    _, pred = shortest_path(T, directed=False, indices=a, return_predecessors=True)
     path = [b]
     while path[-1] != a and pred[path[-1]] >= 0:
         path.append(int(pred[path[-1]]))
-    del breadth_first_order
     return sub[np.array(path[::-1])]
 
 

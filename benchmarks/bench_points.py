@@ -124,11 +124,16 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)  # as the command line runs the fit
     import wiltfit
 
-    rows = []
+    rows, failed = [], []
     for seed in parse_seeds(a.seeds):
         case, tpl, pts, labels = make_cloud(seed, a.points, a.secondaries)
         t0 = time.perf_counter()
-        fit = wiltfit.fit_points(pts, tpl)
+        try:
+            fit = wiltfit.fit_points(pts, tpl)
+        except wiltfit.WiltfitError as e:  # e.g. a template whose base and tip were found together
+            failed.append(dict(seed=seed, outline=case.truth["outline"], message=str(e)))
+            print(f"seed {seed:5d} {case.truth['outline']:10s} REFUSED: {e}", flush=True)
+            continue
         sec = time.perf_counter() - t0
         row = dict(seed=seed, seconds=sec, converged=bool(fit.converged), message=fit.message,
                    true_droop_deg=case.truth["droop_angle_deg"], outline=case.truth["outline"],
@@ -154,12 +159,13 @@ def main(argv=None):
               f"{sec:5.2f} s  {'ok' if row['converged'] else 'NOT CONVERGED: ' + row['message']}"
               + (f"  warm {row['warm_seconds']:.2f} s, scipy {row['scipy_seconds']:.2f} s" if a.scipy else ""), flush=True)
     s = summary(rows)
+    s["refused"] = len(failed)  # counted as failures: not in the distributions above
     if a.scipy:
         ratio = np.array([r["scipy_seconds"] / r["warm_seconds"] for r in rows])
         s["scipy_over_wiltfit"] = dict(median=float(np.median(ratio)), min=float(ratio.min()), max=float(ratio.max()))
     print(json.dumps(s, indent=1))
     if a.json:
-        Path(a.json).write_text(json.dumps(dict(rows=rows, summary=s), indent=1, default=float))
+        Path(a.json).write_text(json.dumps(dict(rows=rows, refused=failed, summary=s), indent=1, default=float))
 
 
 if __name__ == "__main__":

@@ -159,23 +159,22 @@ def test_fit_json_describes_the_cloud_fit(fitted, leaf):
     assert res["fit_seconds"] > 0 and res["wiltfit_version"] and "base_xyz" in res["units"]
 
 
-def test_the_cloud_fit_is_near_leafgen_s_truth(fitted, leaf):
-    """leafgen seed 0 (chosen after running seeds 0-4, not held out): a converged fit, its
-    traits near the generator's own."""
+def test_the_cloud_fit_json_is_consistent(fitted, leaf):
+    """What fit.json says agrees with itself and the exit status (the fit's accuracy is
+    tests/test_fit_points.py's, on held-out clouds)."""
     res = _strict_json(fitted.out / "fit.json")
-    tr, L = leaf.truth, leaf.length_cm
-    print(
-        f"tip drop {res['traits']['tip_drop_cm']:.2f} cm (true {tr['tip_drop_cm']:.2f}), droop "
-        f"{res['traits']['droop_angle_deg']:.1f} deg (true {tr['droop_angle_deg']:.1f}), projected area "
-        f"{res['traits']['projected_area_cm2']:.2f} cm2 (true {tr['projected_area_cm2']:.2f}), "
-        f"median distance {10 * res['quality'][0]['median_cm']:.2f} mm, {res['fit_seconds']:.0f} s"
-    )
-    assert fitted.rc == 0 and res["converged"]
-    assert abs(res["traits"]["tip_drop_cm"] - tr["tip_drop_cm"]) < 0.05 * L
-    assert abs(res["traits"]["droop_angle_deg"] - tr["droop_angle_deg"]) < 5.0
-    assert res["traits"]["projected_area_cm2"] == pytest.approx(tr["projected_area_cm2"], rel=0.15)
-    # where the base is in the cloud's frame: leafgen's base is at its origin
-    assert np.linalg.norm(res["pose"]["base_xyz"]) < 0.05 * L
+    assert (fitted.rc == 0) == bool(res["converged"]) and fitted.rc in (0, 3)
+    q = res["quality"][0]
+    if res["converged"]:
+        assert q["median_cm"] <= q["tolerance_cm"] and not res["message"]
+    else:
+        assert res["message"]
+    for k in ("tip_drop_cm", "droop_angle_deg", "projected_area_cm2"):
+        assert np.isfinite(res["traits"][k])
+    # the base lies within the cloud's extent, and the leaf about as long as the template
+    base = np.asarray(res["pose"]["base_xyz"])
+    assert np.all(base >= leaf.xyz.min(axis=0) - 1.0) and np.all(base <= leaf.xyz.max(axis=0) + 1.0)
+    assert 0.8 < res["pose"]["scale"] < 1.25
 
 
 def test_the_glb_is_the_fitted_leaf_with_its_base_at_the_origin(fitted, leaf):

@@ -221,16 +221,22 @@ def _rivals(sol, lay, Ys, loss, best, args, n_views) -> str:
     return ""
 
 
-def score_starts(sol, Y: np.ndarray, args) -> np.ndarray:
-    """Stage-1 cost of every candidate, ``SCORE_CHUNK`` at a time."""
+def in_chunks(f, X: np.ndarray, size: int) -> np.ndarray:
+    """``f`` of the rows of ``X``, ``size`` rows at a time (the last chunk padded with copies of
+    its first row and cut back), so that a compiled ``f`` sees one shape."""
     out = []
-    for i in range(0, len(Y), SCORE_CHUNK):
-        chunk = Y[i : i + SCORE_CHUNK]
-        pad = SCORE_CHUNK - len(chunk)
+    for i in range(0, len(X), size):
+        chunk = X[i : i + size]
+        pad = size - len(chunk)
         if pad:
             chunk = np.concatenate([chunk, np.repeat(chunk[:1], pad, axis=0)])
-        out.append(np.asarray(sol.loss(jnp.asarray(chunk), args))[: SCORE_CHUNK - pad])
-    return np.concatenate(out)
+        out.append(np.asarray(f(jnp.asarray(chunk)))[: size - pad])
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def score_starts(sol, Y: np.ndarray, args) -> np.ndarray:
+    """Stage-1 cost of every candidate, ``SCORE_CHUNK`` at a time."""
+    return in_chunks(lambda c: sol.loss(c, args), Y, SCORE_CHUNK)
 
 
 def solve_stage(sol, Y0: np.ndarray, args):

@@ -31,7 +31,7 @@ import numpy as np
 
 from .._errors import WiltfitError
 from ..residual import POINT_UNIT_CM, PointTarget, nearest_faces, point_triangle_distance
-from ._fit import N_TRACKS, layout_of, score_starts, solve_stage, standard_errors
+from ._fit import N_TRACKS, in_chunks, layout_of, score_starts, solve_stage, standard_errors
 from ._objective import OUTCOMES, STAGES, get_solver, make_args
 from ._result import FitResult
 from ._starts import BENDS_RISING, BENDS_UNIFORM, pick_diverse, profiles
@@ -396,15 +396,7 @@ def point_distances(xyz, vertices, lay, chunk: int = 2048) -> np.ndarray:
     V[: len(vertices)] = vertices
     V[len(vertices) :] = vertices[0] + 1e4
     Vj = jnp.asarray(V)
-    out = []
-    for i in range(0, len(xyz), chunk):
-        part = xyz[i : i + chunk]
-        pad = chunk - len(part)
-        if pad:
-            part = np.concatenate([part, np.repeat(part[:1], pad, axis=0)])
-        d = np.asarray(_distances_chunk(jnp.asarray(part), Vj, A.faces, A.vertex_faces, A.face_valid))
-        out.append(d[: chunk - pad])
-    return np.concatenate(out) if out else np.zeros(0)
+    return in_chunks(lambda P: _distances_chunk(P, Vj, A.faces, A.vertex_faces, A.face_valid), np.asarray(xyz), chunk)
 
 
 def _finish(sol, lay, template, xyz, anchor, y, code, steps, args, r, J) -> FitResult:

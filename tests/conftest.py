@@ -159,3 +159,39 @@ def gltf_problems(reports: dict) -> list[str]:
         for name, report in reports.items()
         if report["numErrors"] or report["numWarnings"]
     ]
+
+
+# ----------------------------------------------------------------------------- the command line
+@pytest.fixture(scope="session")
+def cache_dir():
+    """The suite's persistent compilation cache, which every CLI subprocess shares."""
+    JAX_CACHE.mkdir(parents=True, exist_ok=True)
+    return JAX_CACHE
+
+
+@pytest.fixture
+def suite_cache(monkeypatch, cache_dir):
+    """The CLI's compilation cache is the suite's, never the user's home; JAX's cache folder is
+    left as it was."""
+    monkeypatch.setenv("WILTFIT_CACHE_DIR", str(cache_dir))
+    before = jax.config.jax_compilation_cache_dir
+    yield
+    jax.config.update("jax_compilation_cache_dir", before)
+
+
+def cli_env(cache_dir) -> dict:
+    """The environment of a ``wiltfit`` subprocess: the suite's cache, CPU, this checkout's
+    sources first."""
+    env = dict(os.environ, WILTFIT_CACHE_DIR=str(cache_dir), JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO / "src"), os.environ.get("PYTHONPATH", "")) if p)
+    return env
+
+
+def run_cli(argv) -> int:
+    """``wiltfit ARGV`` in this process; argparse's own errors exit through SystemExit."""
+    from wiltfit.cli import main
+
+    try:
+        return main(argv)
+    except SystemExit as e:
+        return int(e.code)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
 import signal
 import socket
@@ -26,6 +25,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from conftest import cli_env, run_cli
 from wiltfit.cli import main
 
 REPO = Path(__file__).resolve().parent.parent
@@ -35,38 +35,8 @@ ROW_FILES = ["fit.json", "leaf.glb", "overlay.png", "row.json"]
 LIMIT_S = 600
 
 
-@pytest.fixture(scope="session")
-def cache_dir():
-    """The suite's persistent compilation cache, which every subprocess here shares."""
-    from conftest import JAX_CACHE
-
-    JAX_CACHE.mkdir(parents=True, exist_ok=True)
-    return JAX_CACHE
-
-
-@pytest.fixture(autouse=True)
-def _suite_cache(monkeypatch, cache_dir):
-    """The batch's compilation cache is the suite's, never the user's home; JAX's cache folder
-    is left as it was."""
-    import jax
-
-    monkeypatch.setenv("WILTFIT_CACHE_DIR", str(cache_dir))
-    before = jax.config.jax_compilation_cache_dir
-    yield
-    jax.config.update("jax_compilation_cache_dir", before)
-
-
-def _env(cache_dir) -> dict:
-    env = dict(os.environ, WILTFIT_CACHE_DIR=str(cache_dir), JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO / "src"), os.environ.get("PYTHONPATH", "")) if p)
-    return env
-
-
-def _run(argv) -> int:
-    try:
-        return main(argv)
-    except SystemExit as e:
-        return int(e.code)
+pytestmark = pytest.mark.usefixtures("suite_cache")  # the suite's compilation cache (conftest)
+_env, _run = cli_env, run_cli
 
 
 def _read_table(path) -> list[dict]:

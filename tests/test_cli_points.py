@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import subprocess
 import sys
 import time
@@ -26,7 +25,7 @@ import numpy as np
 import pytest
 
 from conftest import gltf_problems
-from wiltfit.cli import main
+from conftest import cli_env, run_cli
 
 REPO = Path(__file__).resolve().parent.parent
 POINTS_FILES = ["fit.json", "leaf.glb", "points.png"]
@@ -39,39 +38,8 @@ SEED = 0
 N_POINTS = 4000
 
 
-@pytest.fixture(scope="module")
-def cache_dir():
-    """The suite's persistent compilation cache, which every process here shares."""
-    from conftest import JAX_CACHE
-
-    JAX_CACHE.mkdir(parents=True, exist_ok=True)
-    return JAX_CACHE
-
-
-@pytest.fixture(autouse=True)
-def _suite_cache(monkeypatch, cache_dir):
-    """The CLI's compilation cache is the suite's, never the user's home; JAX's cache folder is
-    left as it was."""
-    import jax
-
-    monkeypatch.setenv("WILTFIT_CACHE_DIR", str(cache_dir))
-    before = jax.config.jax_compilation_cache_dir
-    yield
-    jax.config.update("jax_compilation_cache_dir", before)
-
-
-def _env(cache_dir) -> dict:
-    env = dict(os.environ, WILTFIT_CACHE_DIR=str(cache_dir), JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO / "src"), os.environ.get("PYTHONPATH", "")) if p)
-    return env
-
-
-def _run(argv) -> int:
-    """`wiltfit ARGV` in this process; argparse's own errors exit through SystemExit."""
-    try:
-        return main(argv)
-    except SystemExit as e:
-        return int(e.code)
+pytestmark = pytest.mark.usefixtures("suite_cache")  # the suite's compilation cache (conftest)
+_env, _run = cli_env, run_cli
 
 
 def _strict_json(path: Path):

@@ -281,12 +281,7 @@ def _project(camera, points):
 def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args, r, J) -> FitResult:
     """The :class:`FitResult` of parameters ``y`` (code, steps: the solver's outcome; ``r`` and
     ``J``: the residual and its Jacobian at ``y``, from the solve)."""
-    y = np.asarray(y, dtype=float)
-    messages = []
-    finite = bool(np.all(np.isfinite(y)))
-    if not finite:
-        messages.append("the solver produced non-finite parameters")
-        y = np.where(np.isfinite(y), y, 0.0)
+    y, finite, messages = checked_params(y)
     nv = len(views)
     world_pad, off, t, world_j = sol.world(jnp.asarray(y), args.tpl, nv)
     off = np.asarray(off)
@@ -344,6 +339,15 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args, r,
         vertices=world_v, joints=world_j, mesh=mesh, traits=traits, masks=masks,
         target_masks=[v.mask for v in views], params=y, pixels=pixels, cost=float(r @ r),
     )
+
+
+def checked_params(y) -> tuple[np.ndarray, bool, list]:
+    """``(y with non-finite entries set to 0, whether all were finite, the messages to report)``
+    of a solve's parameters."""
+    y = np.asarray(y, dtype=float)
+    if np.all(np.isfinite(y)):
+        return y, True, []
+    return np.where(np.isfinite(y), y, 0.0), False, ["the solver produced non-finite parameters"]
 
 
 def standard_errors(lay: Layout, y, r, J, n_joints: int, scale: float):

@@ -31,7 +31,7 @@ import numpy as np
 
 from .._errors import WiltfitError
 from ..residual import POINT_UNIT_CM, PointTarget, nearest_faces, point_triangle_distance
-from ._fit import N_TRACKS, in_chunks, layout_of, score_starts, solve_stage, standard_errors
+from ._fit import N_TRACKS, checked_params, in_chunks, layout_of, score_starts, solve_stage, standard_errors
 from ._objective import OUTCOMES, STAGES, get_solver, make_args
 from ._result import FitResult
 from ._starts import BENDS_RISING, BENDS_UNIFORM, pick_diverse, profiles
@@ -402,12 +402,7 @@ def point_distances(xyz, vertices, lay, chunk: int = 2048) -> np.ndarray:
 def _finish(sol, lay, template, xyz, anchor, y, code, steps, args, r, J) -> FitResult:
     from ..traits import leaf_traits
 
-    y = np.asarray(y, dtype=float)
-    messages = []
-    finite = bool(np.all(np.isfinite(y)))
-    if not finite:
-        messages.append("the solver produced non-finite parameters")
-        y = np.where(np.isfinite(y), y, 0.0)
+    y, finite, messages = checked_params(y)
     world_pad, off, t, world_j = sol.world(jnp.asarray(y), args.tpl, 1, 3)
     nV, nJ = len(template.mesh.vertices), template.n_joints
     world_v, t, world_j = np.asarray(world_pad)[:nV], np.asarray(t)[:nJ], np.asarray(world_j)[:nJ]

@@ -20,8 +20,17 @@ from wiltfit.fit import View, fit_photo, fit_views
 
 from conftest import PHOTOS
 
-#: (scan, turn in degrees, scale): not among the turns and scales looked at while tuning.
-FLAT = [("tree_leaf_scan_single_01.jpg", 90.0, 1.0), ("tree_leaf_scan_single_02.jpg", 270.0, 0.7)]
+#: (scan, turn in degrees, scale): not among the turns and scales looked at while tuning (20, 135
+#: and 200 degrees at 1.2, 0.6 and 1.4). Every single-leaf real scan in tests/data/photos.
+FLAT = [
+    ("tree_leaf_scan_single_01.jpg", 90.0, 1.0),
+    ("tree_leaf_scan_single_02.jpg", 270.0, 0.7),
+    ("tree_leaf_scan_single_01.jpg", 235.0, 0.55),
+    ("tree_leaf_scan_single_02.jpg", 45.0, 1.45),
+    ("soybean_leaflet_blue_bg_pliman.jpg", 310.0, 1.3),
+]
+#: px/cm given for a scan whose scale is not known (the soybean leaflet): any consistent value.
+ASSUMED_PX_PER_CM = 40.0
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +39,10 @@ def flat_fits():
     for name, angle, scale in FLAT:
         src = wiltfit.load_image(PHOTOS / name)
         rgb, info = leafgen.render_real_scan_top_view(str(PHOTOS / name), angle_deg=angle, scale=scale, seed=7)
-        tpl = wiltfit.LeafModel.from_scan(src, px_per_cm=info["src_px_per_cm"])
-        fit = fit_photo(rgb, template=tpl, px_per_cm=info["px_per_cm"], view="top")
+        assert info["scale"] == scale  # the scale asked for fits on the canvas
+        src_ppc = info["src_px_per_cm"] or ASSUMED_PX_PER_CM
+        tpl = wiltfit.LeafModel.from_scan(src, px_per_cm=src_ppc)
+        fit = fit_photo(rgb, template=tpl, px_per_cm=src_ppc * scale, view="top")
         print(name, angle, scale, "droop", round(fit.traits.droop_angle_deg, 2), "tip drop / L",
               round(fit.traits.tip_drop_cm / tpl.length_cm, 4), "IoU", round(fit.iou, 4), "converged", fit.converged)
         out.append((tpl, fit))
@@ -44,11 +55,22 @@ def test_a_real_flat_leaf_seen_from_above_is_found_and_outlined(flat_fits):
         assert fit.iou >= 0.97  # the target
 
 
-@pytest.mark.xfail(reason="not yet met: measured droop 2.0 and 3.0 deg, tip drop 3.5 and 5.2 % of the length", strict=False)
 def test_a_real_flat_leaf_seen_from_above_comes_back_flat(flat_fits):
     for tpl, fit in flat_fits:
         assert abs(fit.traits.droop_angle_deg) <= 1.0  # the targets
         assert abs(fit.traits.tip_drop_cm) <= 0.01 * tpl.length_cm
+
+
+def test_a_leaf_seen_from_above_keeps_a_wilt_its_outline_shows():
+    """The flat comparison of a top view must not flatten a leaf whose silhouette is visibly
+    shorter: the first leafgen case from seed 1100 on whose truth droops at least 40 degrees
+    (chosen by its truth, before any fit), fitted from its true top-view mask."""
+    case = next(c for c in (leafgen.make_case(s, view="top", image_size=(640, 480), px_per_cm=30.0)
+                            for s in range(1100, 1200)) if c.truth["droop_angle_deg"] >= 40.0)
+    tpl = wiltfit.LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+    fit = fit_views([View.orthographic(case.masks["top"], px_per_cm=case.px_per_cm["top"], view="top")], tpl)
+    print("truth droop", case.truth["droop_angle_deg"], "fitted", fit.traits.droop_angle_deg)
+    assert fit.traits.droop_angle_deg >= 0.5 * case.truth["droop_angle_deg"]
 
 
 #: leafgen seeds never used while tuning (the benchmark's tuning seeds are 0-19).

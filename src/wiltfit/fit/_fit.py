@@ -32,7 +32,7 @@ from .._errors import WiltfitError
 from ..camera import OrthographicCamera, PinholeCamera, side_camera, top_camera
 from ..residual import ViewTarget
 from ._objective import OUTCOMES, STAGES, get_solver, make_args
-from ._result import FitResult, fit_quality, iou, render_mask
+from ._result import FitResult, fit_quality, iou, outline_distance, render_mask
 from ._starts import candidates, centreline, pick_diverse
 from ._template import N_POSE, OFFSET_PX, Layout
 
@@ -185,11 +185,31 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     finals.sort(key=lambda c: c[0] if np.isfinite(c[0]) else np.inf)
     _, y_best, code_best, (r_best, J_best) = finals[0]
     res = _finish(sol, lay, template, views, targets, y_best, code_best, steps, a3, r_best, J_best)
+    if top_only and np.isfinite(finals[0][0]):
+        # From above, a wilt shows only as a shorter leaf (to second order in t), and a slightly
+        # wider segmentation is explained as cheaply by a larger leaf that droops a little as by
+        # the template's own size; so the flat, level leaf of the same pose is fitted too, and it
+        # is the answer unless the wilted one matches the photo visibly better.
+        yf = flat_like(lay, y_best)
+        yf, codef, nf, lf, rjf = solve_stage(sol, yf[None], a3)
+        flat = _finish(sol, lay, template, views, targets, yf[0], codef[0], steps, a3, rjf[0][0], rjf[1][0])
+        flat.steps = res.steps = steps = steps + int(nf.sum())
+        gap_wilt = max(outline_distance(m, v.mask) for m, v in zip(res.masks, views))
+        gap_flat = max(outline_distance(m, v.mask) for m, v in zip(flat.masks, views))
+        if np.isfinite(lf[0]) and gap_flat <= gap_wilt + VISIBLE_PX:
+            res = flat
     if rivals and res.converged:
         res.converged = False
         res.message = "; ".join(m for m in (res.message, rivals) if m)
     return res
 
+
+#: Per-joint logit of the flat leaf a top view's fit is compared with: t is 1e-13 and, with
+#: its derivative as small, stays there.
+FLAT_Z = -30.0
+#: px: a wilted fit seen from above is kept only if its outline strays from the photo's less,
+#: by more than this, than the flat leaf's does (:func:`outline_distance`).
+VISIBLE_PX = 1.0
 
 #: Two starts whose first-stage costs are within this factor explain the photo about as well.
 RIVAL_COST = 1.25
@@ -339,6 +359,15 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args, r,
         vertices=world_v, joints=world_j, mesh=mesh, traits=traits, masks=masks,
         target_masks=[v.mask for v in views], params=y, pixels=pixels, cost=float(r @ r),
     )
+
+
+def flat_like(lay: Layout, y) -> np.ndarray:
+    """``y`` with the leaf flat and level: inclination 0, and every joint's ``t`` held at
+    1e-13 by the profiles' constants (which no prior pulls on), so that no step leaves it."""
+    p, off, _, _ = lay.split(np.asarray(y, dtype=float))
+    p = p.copy()
+    p[1] = 0.0
+    return lay.pack(*p, off, lay.profile((FLAT_Z, 0.0, 0.0)), np.zeros(lay.size["joints"]))
 
 
 def checked_params(y) -> tuple[np.ndarray, bool, list]:

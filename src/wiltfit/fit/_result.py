@@ -106,6 +106,24 @@ def fit_quality(fitted: np.ndarray, target: np.ndarray, *, length_px: float = ma
     return out
 
 
+def outline_distance(fitted: np.ndarray, target: np.ndarray, q: float = 99.0) -> float:
+    """How far a fitted outline strays from a silhouette's where it strays most, px: the larger of
+    the two directed ``q``-th percentiles of the distance from one outline to the other (one
+    stray pixel of either does not count)."""
+    import cv2
+
+    out = 0.0
+    for a, b in ((fitted, target), (target, fitted)):
+        pa, pb = _outline(np.asarray(a, dtype=bool)), _outline(np.asarray(b, dtype=bool))
+        if not (pa.size and pb.size):
+            return math.inf
+        ob = np.ones(b.shape, dtype=np.uint8)
+        ob[pb[:, 1], pb[:, 0]] = 0
+        dt = cv2.distanceTransform(ob, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        out = max(out, float(np.percentile(dt[pa[:, 1], pa[:, 0]], q)))
+    return out
+
+
 @dataclass(eq=False)
 class FitResult:
     """The outcome of a fit.

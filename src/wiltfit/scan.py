@@ -16,9 +16,10 @@ view, i.e. on the left of an observer looking along the midvein from base to tip
 How the base and tip are found (:func:`find_base_tip`). If an end of the leaf's mirror-symmetry
 axis sits in a notch, the base is the bottom of that sinus (cordate and lobed leaves; where a
 petiole stub shows by its colour, there). Otherwise, of the two ends of the principal axis, the
-base is the end that is brown or woody while the other is green (a petiole), else the end whose
-thin stalk is straight while the other's curls (a drip tip dried or curled into a hook), else the
-end holding more of the leaf's area (tips are acute or acuminate more often than bases). A
+base is the end whose thin stalk is straight while the other's curls (a drip tip dried or curled
+into a hook), else the end that is brown or woody while the other is green (a petiole), else the
+end of the leaf's one parallel-sided stalk, else the end holding more of the leaf's area (tips
+are acute or acuminate more often than bases). A
 petiole there is cut off and the base put where it met the blade. The tip is the physical end
 of the blade: the point farthest from the base along paths inside it, so a curled tip is
 followed to its end; for a nearly symmetric leaf told apart by shape alone, where the mirror
@@ -30,6 +31,7 @@ base is not browner or broader than its tip — pass ``base=`` and ``tip=`` ther
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,6 +62,9 @@ _SINUS_STUB = 0.03
 # other end must be green (at least _GREEN of the blade's) for the rule to decide.
 _BROWN = 0.3
 _GREEN = 0.4
+# ... measured on the end's pixels at least _MIDDLE of its greatest depth inside the leaf.
+_MIDDLE = 0.6
+_INNER_PX = 1.4
 # A stalk at an end that ends at least _CURLED_DEG off the leaf's axis is a curled tip, if the
 # stalk at the other end ends at least _CURL_MARGIN_DEG closer to it.
 _CURLED_DEG = 60.0
@@ -210,15 +215,20 @@ def find_base_tip(
        leaf's length inside the convex hull), that is the base (cordate and lobed leaves): the
        middle of the notch's (often flat) bottom, or, where a petiole stub shows by its colour
        near the bottom, the stub (rule ``"sinus (petiole)"``).
-    2. **petiole colour** (needs ``image``) — otherwise the ends of the principal axis are
-       compared: if the last 3 % of one is brown or woody (greenness below 0.3 of the blade's)
-       while the other is green (above 0.4 of it), the brown end carries the petiole and is the
-       base. Two brown ends (a petiole and a dried tip) or a merely paler end (glare, a lesion)
-       do not decide.
-    3. **curled tip** — otherwise, if both ends carry a thin stalk (at least 3 of its widths
+    2. **curled tip** — otherwise, if both ends carry a thin stalk (at least 3 of its widths
        long) and one ends 60 degrees or more off the leaf's axis, at least 40 degrees more
        than the other, the curled one is a drip tip dried or curled into a hook, and the other
-       end is the base.
+       end is the base. This comes before the colour, since a dried tip is brown like a
+       petiole.
+    3. **petiole colour** (needs ``image``) — otherwise the ends of the principal axis are
+       compared: if the middle of the last 3 % of one (its pixels at least 0.6 of that end's
+       greatest depth inside the leaf; an end with no pixel 1.4 px inside has no colour of its
+       own, since a thin tip's pixels mix with the background) is brown or woody (greenness
+       below 0.3 of the blade's) while the other is green (above 0.4 of it), the brown end
+       carries the petiole and is the base. Two brown ends (a petiole and a dried tip) or a
+       merely paler end (glare, a lesion) do not decide.
+    3b. **petiole** — otherwise a leaf with exactly one thin, parallel-sided stalk has its
+       base there.
     4. **blunt** — otherwise the end whose last 25 % holds more of the leaf's area is the base
        (tips are acute or acuminate more often than bases).
 
@@ -284,23 +294,33 @@ def find_base_tip(
         ends = [pts[int(np.argmax(s))], pts[int(np.argmin(s))]]  # (+d end, -d end)
         sel = [s > hi - 0.03 * length, s < lo + 0.03 * length]
         decided = None
-        if image is not None:
+        # Of two stalks, a curled one is a tip: a petiole runs on along the midvein. Looked at
+        # first, since a dried tip is brown like a petiole.
+        turn = [_stalk_turn(mask, e, sgn * d) for e, sgn in zip(ends, (1.0, -1.0))]
+        info["stalk_turn_deg"] = turn
+        if None not in turn and max(turn) >= _CURLED_DEG and max(turn) - min(turn) >= _CURL_MARGIN_DEG:
+            decided = int(np.argmin(turn))
+            info["rule"] = "curled tip"
+        if decided is None and image is not None:
             g = green_index(image)
             blade_g = float(np.median(g[mask]))
-            g_end = [float(np.median(g[v[k], u[k]])) for k in sel]
+            # the colour of each end's inside: its outermost pixels mix with the background,
+            # which makes a thin green tip look pale
+            # the colour along each end's middle: its outer pixels mix with the background,
+            # which makes a thin green tip look pale
+            depth = ndimage.distance_transform_edt(mask)[v, u]
+            g_end = []
+            for k in sel:
+                mid = k & (depth >= _MIDDLE * depth[k].max())
+                # an end no pixel of which lies _INNER_PX inside has no colour of its own
+                g_end.append(float(np.median(g[v[mid], u[mid]])) if depth[k].max() >= _INNER_PX else math.nan)
             info["green_ends"] = g_end
             # One end brown or woody, the other green: a petiole. (Two brown ends are a
             # petiole and a dried tip; a merely paler end is glare or a lesion.)
             lo_g, hi_g = sorted(g_end)
-            if blade_g > 0 and lo_g < _BROWN * blade_g and hi_g >= _GREEN * blade_g:
+            if blade_g > 0 and math.isfinite(lo_g + hi_g) and lo_g < _BROWN * blade_g and hi_g >= _GREEN * blade_g:
                 decided = int(np.argmin(g_end))
                 info["rule"] = "petiole colour"
-        if decided is None:
-            turn = [_stalk_turn(mask, e, sgn * d) for e, sgn in zip(ends, (1.0, -1.0))]
-            info["stalk_turn_deg"] = turn
-            if None not in turn and max(turn) >= _CURLED_DEG and max(turn) - min(turn) >= _CURL_MARGIN_DEG:
-                decided = int(np.argmin(turn))
-                info["rule"] = "curled tip"
         stalk_end = _petiole_end(mask) if decided is None else None
         if stalk_end is not None:
             info["rule"] = "petiole"

@@ -83,7 +83,6 @@ def fit_quality(fitted: np.ndarray, target: np.ndarray, *, length_px: float = ma
     and ``iou``. ``length_px`` is the leaf's length in the photo's pixels: the tolerance never
     exceeds ``MAX_BOUNDARY_LENGTH`` of it (a blob is thick, a leaf outline is not that loose).
     """
-    import cv2
     from skimage.morphology import skeletonize
 
     fitted = np.asarray(fitted, dtype=bool)
@@ -91,18 +90,7 @@ def fit_quality(fitted: np.ndarray, target: np.ndarray, *, length_px: float = ma
     thick = float(target.sum()) / max(float(skeletonize(target).sum()), 1.0)
     out = dict(iou=iou(fitted, target), thickness_px=thick)
     out["tolerance_px"] = max(min(MAX_BOUNDARY_RATIO * thick, MAX_BOUNDARY_LENGTH * length_px), MIN_BOUNDARY_PX)
-    if not fitted.any():
-        out["boundary_px"] = math.inf
-        return out
-    d = []
-    for a, b in ((fitted, target), (target, fitted)):
-        ob = np.zeros(b.shape, dtype=np.uint8)
-        pts = _outline(b)
-        ob[pts[:, 1], pts[:, 0]] = 1
-        dt = cv2.distanceTransform(1 - ob, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        pa = _outline(a)
-        d.append(float(np.percentile(dt[pa[:, 1], pa[:, 0]], 90)) if pa.size else math.inf)
-    out["boundary_px"] = max(d)
+    out["boundary_px"] = outline_distance(fitted, target, 90.0)
     return out
 
 

@@ -18,8 +18,9 @@ axis sits in a notch, the base is the bottom of that sinus (cordate and lobed le
 petiole stub shows by its colour, there). Otherwise, of the two ends of the principal axis, the
 base is the end whose thin stalk is straight while the other's curls (a drip tip dried or curled
 into a hook), else the end that is brown or woody while the other is green (a petiole), else the
-end of the leaf's one parallel-sided stalk, else the end holding more of the leaf's area (tips
-are acute or acuminate more often than bases). A
+end of the leaf's one parallel-sided stalk, else the end the secondary veins open toward is the
+tip, else the end holding more of the leaf's area (tips are acute or acuminate more often than
+bases). A
 petiole there is cut off and the base put where it met the blade. The tip is the physical end
 of the blade: the point farthest from the base along paths inside it, so a curled tip is
 followed to its end; for a nearly symmetric leaf told apart by shape alone, where the mirror
@@ -229,6 +230,8 @@ def find_base_tip(
        merely paler end (glare, a lesion) do not decide.
     3b. **petiole** — otherwise a leaf with exactly one thin, parallel-sided stalk has its
        base there.
+    3c. **veins** (needs ``image``) — otherwise, if the secondary veins clearly open toward one
+       end (:func:`_vein_slant` at least 0.1 either way), that end is the tip.
     4. **blunt** — otherwise the end whose last 25 % holds more of the leaf's area is the base
        (tips are acute or acuminate more often than bases).
 
@@ -236,7 +239,7 @@ def find_base_tip(
     cut off, and the base is where it met the blade. The tip is the physical end of the blade:
     the boundary point farthest from the base along paths inside the blade (the middle of the
     boundary within 1 % of that distance), so that a curled tip is followed to its end; after
-    rule 4 (a nearly symmetric leaf, its ends told apart by shape alone; a rounded tip's
+    rules 3c and 4 (a nearly symmetric leaf, its ends told apart by shape alone; a rounded tip's
     farthest point wanders with the pixels) it is where the mirror axis leaves the blade, and
     after rule 1 the farthest point the base sees in a straight line.
 
@@ -324,7 +327,13 @@ def find_base_tip(
         stalk_end = _petiole_end(mask) if decided is None else None
         if stalk_end is not None:
             info["rule"] = "petiole"
-        elif decided is None:
+        elif decided is None and image is not None:
+            slant = _vein_slant(mask, image, c, d)
+            info["vein_slant"] = slant
+            if abs(slant) >= _VEIN_SLANT:
+                decided = 1 if slant > 0 else 0  # the tip at the +d end: the base at the other
+                info["rule"] = "veins"
+        if stalk_end is None and decided is None:
             area = [np.count_nonzero(s > hi - 0.25 * length), np.count_nonzero(s < lo + 0.25 * length)]
             info["end_area"] = area
             decided = int(np.argmax(area))
@@ -365,7 +374,7 @@ def find_base_tip(
     base = bcont[int(np.argmin(np.linalg.norm(bcont - base, axis=1)))]
     if info["rule"].startswith("sinus"):
         tip = _visible_tip(bcont, base, 0.5)
-    elif info["rule"] == "blunt":
+    elif info["rule"] in ("blunt", "veins"):
         # No petiole, no curl, base and tip told apart by shape alone: the leaf is nearly
         # symmetric, and its tip is where the mirror axis leaves the blade (on a rounded tip
         # the farthest point wanders with the pixels).
@@ -412,6 +421,50 @@ def _petiole_end(mask: np.ndarray):
             i = int(np.argmax(beyond[v, u]))
             found.append(np.array([float(u[i]), float(v[i])]))
     return found[0] if len(found) == 1 else None
+
+
+#: The secondary veins' mean slant (see :func:`_vein_slant`) that decides which end is the tip.
+_VEIN_SLANT = 0.1
+
+
+def _vein_slant(mask: np.ndarray, image: np.ndarray, c: np.ndarray, d: np.ndarray) -> float:
+    """Which way the secondary veins open: the mean, over the blade between the midvein and the
+    margin, of the axial component (along ``d``) of the local vein direction taken pointing away
+    from the midvein, weighted by how line-like the texture is there; in [-1, 1], positive when
+    the veins open toward the +``d`` end.
+
+    Secondaries leave the midvein at acute angles toward the tip, so the sign tells the tip's end
+    where the outline cannot (an obovate leaf's broad end is its tip). The direction is the
+    structure tensor's (gradients smoothed over 4 px), on the blade's middle 20-80 % of its
+    length, 20-75 % of the way from the midvein to the margin, away from the margin's own edge.
+    """
+    from scipy import ndimage
+
+    v, u = np.nonzero(mask)
+    pts = np.column_stack([u, v]).astype(float)
+    n = np.array([-d[1], d[0]])
+    s, t = (pts - c) @ d, (pts - c) @ n
+    length = max(float(np.ptp(s)), 1e-9)
+    g = ndimage.gaussian_filter(np.asarray(image, float).mean(axis=2), 1.0)
+    gu, gv = ndimage.sobel(g, axis=1), ndimage.sobel(g, axis=0)
+    juu, jvv, juv = (ndimage.gaussian_filter(a, 4.0) for a in (gu * gu, gv * gv, gu * gv))
+    pos = (s - s.min()) / length
+    k = np.clip((pos * 20).astype(int), 0, 19)
+    half = np.zeros(20)
+    np.maximum.at(half, k, np.abs(t))
+    rel = np.abs(t) / np.maximum(half[k], 1.0)
+    depth = ndimage.distance_transform_edt(mask)[v, u]
+    sel = (rel > 0.2) & (rel < 0.75) & (pos > 0.2) & (pos < 0.8) & (depth > 12.0)
+    if not sel.any():
+        return 0.0
+    vs, us = v[sel], u[sel]
+    a, b, e = juu[vs, us], jvv[vs, us], juv[vs, us]
+    # the veins run across the dominant gradient
+    th = 0.5 * np.arctan2(2.0 * e, a - b) + 0.5 * np.pi
+    vd = np.column_stack([np.cos(th), np.sin(th)])
+    vd *= (np.sign(vd @ n) * np.sign(t[sel]))[:, None]  # pointing away from the midvein
+    w = np.sqrt((a - b) ** 2 + 4.0 * e**2) / np.maximum(a + b, 1e-12)  # coherence
+    return float(np.sum((vd @ d) * w) / max(float(np.sum(w)), 1e-12))
 
 
 def _axis_exit(contour: np.ndarray, c: np.ndarray, d: np.ndarray, base: np.ndarray) -> np.ndarray:

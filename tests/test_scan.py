@@ -9,7 +9,7 @@ from conftest import PHOTOS
 from wiltfit import LeafModel, WiltfitError
 from wiltfit.images import load_image
 from wiltfit.outline import preset
-from wiltfit.scan import template_from_scan
+from wiltfit.scan import find_base_tip, template_from_scan
 from wiltfit.segmentation import segment_components
 from wiltfit.silhouette import Silhouette, mask_iou
 
@@ -316,3 +316,29 @@ def test_a_leaf_with_a_hooked_tip_gets_a_midvein_along_its_centreline(scans, mod
     mid = model.rest[model.skeleton.vein_joints(0), :2]
     assert np.allclose(mid[-1], o.tip) and len(mid) == 21
     assert max(shapely.LineString(o.midvein).distance(shapely.points(mid))) < 0.02 * o.length
+
+
+def _veined_ellipse(toward_right: bool) -> np.ndarray:
+    """A plain symmetric green ellipse on white with a midvein and secondaries drawn opening
+    toward the right (or the left) end: only the veins tell its ends apart."""
+    import cv2
+
+    img = np.full((300, 520, 3), 245, np.uint8)
+    cv2.ellipse(img, (260, 150), (220, 80), 0.0, 0, 360, (40, 140, 40), -1)
+    cv2.line(img, (45, 150), (475, 150), (20, 90, 20), 3)
+    sgn = 1 if toward_right else -1
+    for x in range(110, 420, 28):
+        for side in (-1, 1):
+            cv2.line(img, (x, 150), (x + sgn * 45, 150 + side * 60), (20, 90, 20), 2)
+    return img
+
+
+@pytest.mark.parametrize("toward_right", [True, False])
+def test_the_secondary_veins_tell_the_tip_of_a_symmetric_leaf(toward_right):
+    from wiltfit.segmentation import segment_leaf
+
+    img = _veined_ellipse(toward_right)
+    base, tip, info = find_base_tip(segment_leaf(img), img)
+    assert info["rule"] == "veins"
+    assert (tip[0] > base[0]) == toward_right
+    assert abs(info["vein_slant"]) >= 0.1

@@ -108,8 +108,8 @@ def test_independent_side_views_give_finite_traits_near_the_truth(side_fits):
     assert conv.sum() >= len(conv) // 2
 
 
-@pytest.mark.xfail(reason="not yet met: measured droop errors 16.8, 0.9, 5.5, 0.7 deg; tip drop 29, 2, 16, 0.2 % of L; "
-                   "the 16.8 and 5.5 deg fits say they converged", strict=False)
+@pytest.mark.xfail(reason="not yet met: measured droop errors 16.6, 0.9, 58.1, 0.7 deg; tip drop 29, 2, 95, 0.2 % of L; "
+                   "the 16.6 and 58.1 deg fits say they converged", strict=False)
 def test_independent_side_views_meet_the_targets(side_fits):
     droop, drop, conv = _side_errors(side_fits)
     assert np.median(droop) <= 2.0 and np.percentile(droop, 90) <= 5.0

@@ -260,6 +260,7 @@ def find_base_tip(
     contour = sil.contours[0]
     v, u = np.nonzero(mask)
     pts = np.column_stack([u, v]).astype(np.float64)
+    edt = ndimage.distance_transform_edt(mask)
     info: dict = {}
 
     # (1) sinus, on the mirror axis
@@ -307,11 +308,9 @@ def find_base_tip(
         if decided is None and image is not None:
             g = green_index(image)
             blade_g = float(np.median(g[mask]))
-            # the colour of each end's inside: its outermost pixels mix with the background,
-            # which makes a thin green tip look pale
             # the colour along each end's middle: its outer pixels mix with the background,
             # which makes a thin green tip look pale
-            depth = ndimage.distance_transform_edt(mask)[v, u]
+            depth = edt[v, u]
             g_end = []
             for k in sel:
                 mid = k & (depth >= _MIDDLE * depth[k].max())
@@ -328,7 +327,7 @@ def find_base_tip(
         if stalk_end is not None:
             info["rule"] = "petiole"
         elif decided is None and image is not None:
-            slant = _vein_slant(mask, image, c, d)
+            slant = _vein_slant(mask, image, c, d, edt)
             info["vein_slant"] = slant
             if abs(slant) >= _VEIN_SLANT:
                 decided = 1 if slant > 0 else 0  # the tip at the +d end: the base at the other
@@ -341,7 +340,6 @@ def find_base_tip(
         base_end = ends[decided] if stalk_end is None else stalk_end
 
     # Cut the petiole off: the thin part of the leaf at the base end.
-    edt = ndimage.distance_transform_edt(mask)
     r = max(2, int(round(0.1 * float(edt.max()))))
     pad = r + 1
     opened = ndimage.binary_opening(np.pad(mask, pad), structure=_disk(r))[pad:-pad, pad:-pad]
@@ -375,9 +373,9 @@ def find_base_tip(
     if info["rule"].startswith("sinus"):
         tip = _visible_tip(bcont, base, 0.5)
     elif info["rule"] in ("blunt", "veins"):
-        # No petiole, no curl, base and tip told apart by shape alone: the leaf is nearly
-        # symmetric, and its tip is where the mirror axis leaves the blade (on a rounded tip
-        # the farthest point wanders with the pixels).
+        # No petiole, no curl, base and tip told apart by shape or veins alone: the leaf is
+        # nearly symmetric, and its tip is where the mirror axis leaves the blade (on a rounded
+        # tip the farthest point wanders with the pixels).
         tip = _axis_exit(bcont, c_sym, d_sym, base)
     else:
         tip = _far_tip(blade, bcont, base)
@@ -427,7 +425,7 @@ def _petiole_end(mask: np.ndarray):
 _VEIN_SLANT = 0.1
 
 
-def _vein_slant(mask: np.ndarray, image: np.ndarray, c: np.ndarray, d: np.ndarray) -> float:
+def _vein_slant(mask: np.ndarray, image: np.ndarray, c: np.ndarray, d: np.ndarray, edt: np.ndarray) -> float:
     """Which way the secondary veins open: the mean, over the blade between the midvein and the
     margin, of the axial component (along ``d``) of the local vein direction taken pointing away
     from the midvein, weighted by how line-like the texture is there; in [-1, 1], positive when
@@ -436,7 +434,8 @@ def _vein_slant(mask: np.ndarray, image: np.ndarray, c: np.ndarray, d: np.ndarra
     Secondaries leave the midvein at acute angles toward the tip, so the sign tells the tip's end
     where the outline cannot (an obovate leaf's broad end is its tip). The direction is the
     structure tensor's (gradients smoothed over 4 px), on the blade's middle 20-80 % of its
-    length, 20-75 % of the way from the midvein to the margin, away from the margin's own edge.
+    length, 20-75 % of the way from the midvein to the margin, away from the margin's own edge
+    (``edt``: the mask's distance transform, px).
     """
     from scipy import ndimage
 
@@ -453,7 +452,7 @@ def _vein_slant(mask: np.ndarray, image: np.ndarray, c: np.ndarray, d: np.ndarra
     half = np.zeros(20)
     np.maximum.at(half, k, np.abs(t))
     rel = np.abs(t) / np.maximum(half[k], 1.0)
-    depth = ndimage.distance_transform_edt(mask)[v, u]
+    depth = edt[v, u]
     sel = (rel > 0.2) & (rel < 0.75) & (pos > 0.2) & (pos < 0.8) & (depth > 12.0)
     if not sel.any():
         return 0.0

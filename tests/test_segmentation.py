@@ -209,11 +209,12 @@ def test_cast_shadow_is_left_out():
 
 
 def side_view(rng, *, shape=(300, 420), background=(236, 236, 232), leaf=(45, 115, 40), shade=0.35,
-              stem=(75, 125, 55), stem_width=6.0, tip_width=2.0, blur=0.8, noise=5.0, jpeg=85, pot=None):
+              stem=(75, 125, 55), stem_width=6.0, tip_width=2.0, blur=0.8, noise=5.0, jpeg=85, pot=None,
+              stem_gap=0.0):
     """A side view of one drooping leaf: its blade arches out and down and ends in a thin tip
     ``tip_width`` px wide tapering to 1 px, the steep drooping part is shaded darker (by
-    ``shade``), and a stem of another width touches the base and runs off the bottom edge (or
-    into a pot). Drawn at 4x and averaged (anti-aliased), blurred, noisy, JPEG-compressed.
+    ``shade``), and a stem of another width touches the base (or ends ``stem_gap`` px short of
+    it) and runs off the bottom edge (or into a pot). Drawn at 4x and averaged (anti-aliased), blurred, noisy, JPEG-compressed.
 
     Returns the image, the true leaf and stem masks (pixels at least half covered) and the tip
     pixel (u, v): the last pixel of the leaf at the free end.
@@ -241,7 +242,9 @@ def side_view(rng, *, shape=(300, 420), background=(236, 236, 232), leaf=(45, 11
 
     cov_leaf = cover(lambda b, q: cv2.fillPoly(b, [q(ring)], 1))
     foot = np.array([base[0] - 14.0, H + 10.0])
-    cov_stem = cover(lambda b, q: cv2.line(b, tuple(q(base - [3.0, 2.0])), tuple(q(foot)), 1, int(stem_width * ss)))
+    top = base - [3.0, 2.0]
+    top = top + stem_gap * (foot - top) / np.linalg.norm(foot - top)
+    cov_stem = cover(lambda b, q: cv2.line(b, tuple(q(top)), tuple(q(foot)), 1, int(stem_width * ss)))
     uu = np.arange(W)[None, :]
     sh = 1.0 - (1.0 - shade) * np.clip((uu - (base[0] + 200.0)) / 40.0, 0, 1)
     tex = ndimage.gaussian_filter(rng.normal(0, 1, (H, W)), 2.0)
@@ -291,6 +294,42 @@ def test_side_view_leaf_is_kept_whole_without_its_stem(case):
     assert got[tv, tu], "the thin tip is cut off"
     assert got[stem].mean() <= 0.1, "the stem is kept"
     assert ndimage.label(got, structure=np.ones((3, 3)))[1] == 1
+
+
+@pytest.mark.parametrize("stem", [dict(stem_gap=5.0), dict(stem=(110, 80, 50), stem_gap=4.0)], ids=["green", "brown"])
+def test_a_stem_the_leaf_mask_leaves_out_still_marks_the_base(stem):
+    """A stem whose junction blurred into a gap of a few px (the leaf's mask ends short of it) is
+    not leaf, but where it meets the leaf is the base: the side view's base hint. Both cases
+    gave no hint before the stem was followed across the gap."""
+    from wiltfit.fit import photo_view
+
+    img, leaf, stem_mask, _ = side_view(np.random.default_rng(3), **stem)
+    cut, whole = segment_leaf_with_stem(img)
+    assert mask_iou(cut, leaf) >= 0.95 and cut[stem_mask].mean() <= 0.1
+    assert whole[stem_mask].mean() >= 0.8
+    v = photo_view(img, px_per_cm=30.0, view="side")
+    assert v.base_known and np.hypot(*(np.asarray(v.camera.anchor) - (70.0, 120.0))) <= 10.0
+
+
+def test_a_detached_piece_of_the_tip_is_no_stem():
+    """A piece of the thin tip cut off by the segmentation ends freely: it is no stem, and the
+    base is not put there."""
+    from wiltfit.segmentation import _detached_stem
+
+    leaf = np.zeros((200, 300), bool)
+    leaf[90:110, 40:200] = True
+    piece = np.zeros_like(leaf)
+    piece[98:101, 203:260] = True  # thin, long, 3 px from the leaf, ends inside the image
+    assert not _detached_stem(leaf, piece).any()
+    stem = np.zeros_like(leaf)
+    stem[112:200, 38:43] = True  # leads off the bottom edge
+    got = _detached_stem(leaf, stem | piece)
+    assert got[stem].all() and not got[piece].any()
+    # a stem that meets the leaf in two places does not say which is the base
+    fork = np.zeros_like(leaf)
+    fork[111:150, 48:52] = fork[111:150, 148:152] = fork[146:150, 48:152] = fork[146:200, 98:102] = True
+    assert not _detached_stem(leaf, fork).any()
+    assert _detached_stem(leaf, fork & (np.arange(300) < 120)[None, :]).any()  # one prong: a stem
 
 
 def test_stem_removal_is_an_option():

@@ -984,7 +984,72 @@ def segment_leaf_with_stem(
         box = (0, 0, w, h) if roi is None else _check_roi(roi, h, w)
         obstacles = None if unlike is None else _obstacles(unlike, whole)
         leaf = _remove_stem(whole, box=box, obstacles=obstacles)
+        if seed is None and roi is None:
+            # a stem the mask left out (brown, or cut off by a blurred junction): where it
+            # meets the leaf is the base
+            other = mask if unlike is None else (mask | unlike)
+            whole = whole | _detached_stem(whole, other & ~whole, obstacles)
     return leaf, whole
+
+
+#: px: a stem whose junction with the leaf blurred into a gap (or a brown stem, unlike the
+#: backdrop but not green) is taken up to this far from the leaf.
+_STEM_GAP_PX = 5.0
+
+
+def _detached_stem(leaf: np.ndarray, other: np.ndarray, obstacles: np.ndarray | None = None) -> np.ndarray:
+    """A stem that the leaf's mask left out, with the pixels bridging the gap to the leaf; empty
+    where there is none.
+
+    ``other`` is foreground that is not the leaf: other pieces of the mask, and on a uniform
+    backdrop whatever is clearly unlike it (a brown or grey stem is not green). The stem is its
+    largest piece within ``_STEM_GAP_PX`` of the leaf that is long and thin (at least
+    ``_STEM_MIN_ELONGATION`` of its widths long) and leads away, as :func:`remove_stem`'s stems
+    do: to the image border or into an obstacle (a pot, a tray). A pot or a speck is not thin,
+    and a piece of the leaf's own thin tip, cut off by the segmentation, ends freely. A stem
+    that meets the leaf in more than one place is not taken.
+    """
+    from scipy import ndimage
+    from skimage.morphology import skeletonize
+
+    out = np.zeros_like(leaf)
+    if not other.any():
+        return out
+    d_leaf = ndimage.distance_transform_edt(~leaf)
+    lab, n = ndimage.label(other, structure=_EIGHT)
+    near = np.unique(lab[(d_leaf <= _STEM_GAP_PX) & (lab > 0)])
+    best, size = 0, 0
+    for k in near:
+        part = lab == k
+        n_px = int(part.sum())
+        if n_px < 20 or n_px <= size:
+            continue
+        v, u = np.nonzero(part)
+        sub = part[v.min() : v.max() + 1, u.min() : u.max() + 1]
+        width = 2.0 * float(ndimage.distance_transform_edt(np.pad(sub, 1)).max())
+        if float(skeletonize(sub).sum()) < _STEM_MIN_ELONGATION * max(width, 1.0):
+            continue
+        border = (v.min() <= 1 or u.min() <= 1 or v.max() >= leaf.shape[0] - 2 or u.max() >= leaf.shape[1] - 2)
+        into = obstacles is not None and bool((ndimage.binary_dilation(part, structure=_EIGHT, iterations=2) & obstacles).any())
+        if not (border or into):
+            continue
+        best, size = k, n_px
+    if not best:
+        return out
+    part = lab == best
+    # the bridge: a disk over the gap where the stem comes nearest the leaf
+    dd = np.where(part, d_leaf, np.inf)
+    qv, qu = np.unravel_index(int(np.argmin(dd)), dd.shape)
+    r = float(dd[qv, qu]) + 1.0
+    vv, uu = np.ogrid[: leaf.shape[0], : leaf.shape[1]]
+    bridge = (vv - qv) ** 2 + (uu - qu) ** 2 <= r * r
+    stem = (part | bridge) & ~leaf
+    # one junction: a stem that touches the leaf in two places (running past its edge) does
+    # not say which is the base
+    contact = ndimage.binary_dilation(stem, structure=_EIGHT, iterations=2) & leaf
+    if ndimage.label(contact, structure=_EIGHT)[1] != 1:
+        return out
+    return stem
 
 
 def split_stem(mask: Bool[np.ndarray, "H W"], *, max_width_ratio: float = 0.6) -> tuple[np.ndarray, np.ndarray | None]:

@@ -332,6 +332,29 @@ def test_a_detached_piece_of_the_tip_is_no_stem():
     assert _detached_stem(leaf, fork & (np.arange(300) < 120)[None, :]).any()  # one prong: a stem
 
 
+@pytest.mark.parametrize("stem_width", [11, 14])
+def test_a_stem_as_thick_as_a_leaf_seen_edge_on_is_cut_off(stem_width):
+    """A leaf seen edge-on (12 px) is no thicker than its stem: the stem is still told apart by
+    running straight off the image, and the leaf by turning away from it (here by 60 degrees).
+    Both were kept whole before. (A stem of 8 px is cut off too, but takes 22 px of the leaf's
+    start with it: IoU 0.94, a known limit.)"""
+    import cv2
+
+    H, W = 400, 500
+    s = np.linspace(0, 1, 200)
+    arc = np.column_stack([200 + 220 * np.sin(0.5 * np.pi * s), 80 - 40 * np.sin(np.pi * s) + 140 * s**2])
+    leaf = np.zeros((H, W), np.uint8)
+    cv2.polylines(leaf, [np.round(arc).astype(np.int32)], False, 1, 12)
+    stem = np.zeros((H, W), np.uint8)
+    base = arc[0]
+    foot = base + 400 * np.array([-np.cos(np.radians(60)), np.sin(np.radians(60))])
+    cv2.line(stem, tuple(np.round(base).astype(int)), tuple(np.round(foot).astype(int)), 1, stem_width)
+    leaf, stem = leaf.astype(bool), stem.astype(bool) & ~leaf.astype(bool)
+    cut = remove_stem(leaf | stem)
+    assert cut[stem].mean() <= 0.1
+    assert mask_iou(cut, leaf) >= 0.95
+
+
 def test_stem_removal_is_an_option():
     rng = np.random.default_rng(7)
     img, leaf, stem, _ = side_view(rng)

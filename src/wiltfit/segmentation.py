@@ -77,6 +77,8 @@ _EDGE_FRACTION = 0.45
 # skeleton while they turn by less than this (degrees).
 _STEM_MAX_WIDTH = 0.75
 _STEM_MIN_ELONGATION = 4.0
+# ... or, where it runs straight for twice that, as thick as this times the blade's thickness
+_STEM_THICK_MAX = 1.5
 _STEM_MAX_TURN_DEG = 35.0
 # Pixels touching diagonally are connected: a tip one pixel wide often runs diagonally.
 _EIGHT = np.ones((3, 3), bool)
@@ -585,7 +587,10 @@ def _remove_stem(
         # the stem's width: the thickest it gets within a few px of its foot
         reach = ndimage.binary_dilation(foot, structure=_EIGHT, iterations=3, mask=sub)
         width = 2.0 * float(edt[reach].max())
-        if width > _STEM_MAX_WIDTH * thickness:
+        # a stem as thick as the blade (a leaf seen edge-on) counts only if it runs straight
+        # for twice as long: then it may hold the mask's thickest point
+        thick = width > _STEM_MAX_WIDTH * thickness
+        if thick and width > _STEM_THICK_MAX * thickness:
             continue
         if skeleton is None:
             from skimage.morphology import skeletonize
@@ -594,14 +599,19 @@ def _remove_stem(
         start = skeleton & ndimage.binary_dilation(
             foot, structure=_EIGHT, iterations=int(np.ceil(0.5 * width)) + 3, mask=sub
         )
-        line, length = _trace_stem(skeleton, 2.0 * edt, start, width)
-        if length < _STEM_MIN_ELONGATION * max(width, 1.0):
+        line, length, depth = _trace_stem(skeleton, 2.0 * edt, start, width)
+        end = np.unravel_index(int(np.argmax(depth)), depth.shape)
+        if 2.0 * edt[end] <= 1.2 * width:
+            # it stopped where the line turned (a leaf no wider than the stem), a little past
+            # the corner: the leaf's start is no stem
+            line &= depth < length - 1.5 * width
+        if length < _STEM_MIN_ELONGATION * (2.0 if thick else 1.0) * max(width, 1.0):
             continue
         part = sub & (ndimage.distance_transform_edt(~line) <= 0.5 * width + 1.5)
         part &= ~_opening_edt(sub, 0.75 * width + 1.0)
         part |= foot
         # The blade survives: its thickest point, and a fifth of the mask at least.
-        if not part[thickest] and (sub & ~(stem | part)).sum() >= 0.2 * sub.sum():
+        if (thick or not part[thickest]) and (sub & ~(stem | part)).sum() >= 0.2 * sub.sum():
             stem |= part
     if not stem.any():
         return mask
@@ -641,8 +651,9 @@ def _obstacles(unlike: np.ndarray, leaf: np.ndarray) -> np.ndarray:
 def _trace_stem(skeleton: np.ndarray, widths: np.ndarray, start: np.ndarray, width: float):
     """Follow a stem along the mask's skeleton from ``start``: the skeleton pixels reached
     without the width growing past 1.4 times the stem's or the line turning by more than
-    ``_STEM_MAX_TURN_DEG`` (over a few stem widths). Returns them and the longest path length
-    (px).
+    ``_STEM_MAX_TURN_DEG`` (over a few stem widths, and over eight: a corner of up to about 50°
+    passes the short window as a gentle turn). Returns them, the longest path length (px) and
+    each pixel's path length from ``start`` (-1 where not reached).
 
     Where the stem meets the blade, the blade grows wider than the stem, or (a leaf seen
     edge-on, no wider than its petiole) the line turns off the stem's straight course.
@@ -668,10 +679,12 @@ def _trace_stem(skeleton: np.ndarray, widths: np.ndarray, start: np.ndarray, wid
         return p
 
     traced = np.zeros_like(skeleton)
+    dist = np.full(skeleton.shape, -1.0)
     while queue:
         p = queue.popleft()
         traced[p] = True
-        a, b = back(p, k), back(p, 3 * k)
+        dist[p] = depth[p]
+        a, b, c = back(p, k), back(p, 3 * k), back(p, 8 * k)
         for dv in (-1, 0, 1):
             for du in (-1, 0, 1):
                 q = (p[0] + dv, p[1] + du)
@@ -684,10 +697,15 @@ def _trace_stem(skeleton: np.ndarray, widths: np.ndarray, start: np.ndarray, wid
                     step = np.subtract(q, a)
                     if ref @ step < cos_max * np.linalg.norm(ref) * np.linalg.norm(step):
                         continue
+                if c is not None:  # a corner the short window smooths over
+                    ref = np.subtract(p, c)
+                    step = np.subtract(q, a)
+                    if ref @ step < cos_max * np.linalg.norm(ref) * np.linalg.norm(step):
+                        continue
                 parent[q] = p
                 depth[q] = depth[p] + float(np.hypot(dv, du))
                 queue.append(q)
-    return traced, max(depth.values(), default=0.0)
+    return traced, max(depth.values(), default=0.0), dist
 
 
 def _grabcut(image: np.ndarray, mask: np.ndarray, iterations: int) -> np.ndarray:

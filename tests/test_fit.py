@@ -87,6 +87,26 @@ def test_a_silhouette_that_is_not_the_leaf_is_not_converged_and_has_finite_trait
     assert all(np.isfinite(v) for k, v in d.items() if k != "vein_droop_deg")
 
 
+def test_a_stem_hint_away_from_the_base_is_left_for_a_base_that_fits(side_fits):
+    """Where a stem passes behind the blade, it meets the silhouette away from the base. A base
+    the user gives is kept; a base from the stem is left when the leaf fitted from it does not
+    match the photo and one from another base does."""
+    from dataclasses import replace
+
+    from wiltfit.fit import fit_views
+
+    case, free = next((c, f) for c, f in side_fits if f.converged)
+    rows, cols = np.nonzero(case.mask)
+    i = int(np.argmin(np.abs(cols - np.median(cols))))  # the middle of the silhouette
+    view = View.orthographic(case.mask, px_per_cm=case.px_per_cm, view="side", base=(cols[i], rows[i]))
+    given = fit_views([view], case.model)
+    assert not given.converged  # a leaf does not fit from there
+    hinted = fit_views([replace(view, base_from_stem=True)], case.model)
+    assert hinted.converged
+    length_px = case.px_per_cm * case.model.length_cm
+    assert np.hypot(*np.subtract(hinted.pose["base_px"][0], free.pose["base_px"][0])) <= 0.05 * length_px
+
+
 def test_a_solver_subclass_is_built_per_step_budget_and_shares_the_compiled_programs():
     from wiltfit.fit._objective import Solver
 

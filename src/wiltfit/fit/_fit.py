@@ -20,7 +20,7 @@ The track with the lowest final cost is the fit.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import jax
@@ -65,12 +65,18 @@ class View:
     base_known : bool
         Whether the anchor is a base pixel the user gave (a hint the fit stays near), or a
         guess from the silhouette (the fit tries other bases too).
+    base_from_stem : bool
+        Whether the known anchor is where a stem met the leaf in the photo (:func:`photo_view`):
+        a hint the fit starts from, but leaves for another base when the leaf fitted from it
+        does not match the photo and a leaf from another base does, visibly better (a stem
+        that passes behind the blade meets the silhouette away from the base).
     """
 
     mask: Bool[np.ndarray, "H W"]
     camera: OrthographicCamera | PinholeCamera
     sdf: np.ndarray | None = None
     base_known: bool = True
+    base_from_stem: bool = False
 
     @classmethod
     def orthographic(cls, mask, *, px_per_cm: float, view: str = "side", base=None, sdf=None) -> "View":
@@ -201,6 +207,18 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     if rivals and res.converged:
         res.converged = False
         res.message = "; ".join(m for m in (res.message, rivals) if m)
+    if not res.converged and case.starts is None and any(v.base_from_stem for v in views):
+        # The stem's base is only a hint: fitted from it, the leaf does not match the photo (a
+        # stem passing behind the blade meets the silhouette away from the base), so every
+        # base is tried, and the other fit wins if it converges or matches visibly better.
+        free = [replace(v, base_known=False, base_from_stem=False) if v.base_from_stem else v for v in views]
+        other = _fit_case(replace(case, views=free), solver, max_steps)
+        other.steps += res.steps
+        gap = max(outline_distance(m, v.mask) for m, v in zip(res.masks, views))
+        gap_other = max(outline_distance(m, v.mask) for m, v in zip(other.masks, views))
+        if other.converged or gap_other + VISIBLE_PX < gap:
+            return other
+        res.steps = other.steps
     return res
 
 
@@ -556,6 +574,7 @@ def photo_view(
     if base is not None:
         base = finite_vector(base, "base", 2, "a pixel (u, v)")
     mask, sdf, whole = _silhouette_of(photo)
+    from_stem = False
     if view == "top":
         mask, sdf = _without_petiole(mask, photo), None
     else:
@@ -563,8 +582,9 @@ def photo_view(
         if stem_base is not None:
             sdf = None
             if base is None:  # where the stem meets the leaf: the base, as a hint
-                base = stem_base
-    return View.orthographic(mask, px_per_cm=s, view=view, base=base, sdf=sdf)
+                base, from_stem = stem_base, True
+    v = View.orthographic(mask, px_per_cm=s, view=view, base=base, sdf=sdf)
+    return replace(v, base_from_stem=True) if from_stem else v
 
 
 def _without_stem(mask: np.ndarray, whole: np.ndarray | None):

@@ -116,3 +116,35 @@ def test_independent_side_views_meet_the_targets(side_fits):
     assert np.median(drop) <= 0.02
     assert conv.mean() >= 0.95
     assert not np.any((droop > 5.0) & conv)  # every fit off by more than 5 deg is flagged
+
+
+#: leafgen seeds never used while tuning, fitted the way a user fits a photo: wiltfit segments it,
+#: finds the stem and the base, and builds the template from the scan. Fixed before first run,
+#: as the conditions (the benchmark's: 960 x 720 px at 40 px/cm) and the targets (issue 11's).
+HELD_OUT_PHOTOS = list(range(1300, 1308))
+
+
+@pytest.fixture(scope="module")
+def photo_fits():
+    out = []
+    for seed in HELD_OUT_PHOTOS:
+        case = leafgen.make_case(seed, view="side")
+        tpl = wiltfit.LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+        out.append((case, fit_photo(case.photos["side"], template=tpl, px_per_cm=case.px_per_cm["side"], view="side")))
+    return out
+
+
+def test_independent_side_photos_give_finite_traits_near_the_truth(photo_fits):
+    droop, drop, conv = _side_errors(photo_fits)
+    # regression guards from the tuning seeds 0-39 of benchmarks/fit_independent.py, where the
+    # median droop error is 1.1 deg and 35-38 of 40 converge
+    assert np.median(droop) <= 3.0
+    assert conv.mean() >= 0.75
+
+
+def test_independent_side_photos_meet_the_targets(photo_fits):
+    droop, drop, conv = _side_errors(photo_fits)
+    assert np.median(droop) <= 2.0 and np.percentile(droop, 90) <= 5.0
+    assert np.median(drop) <= 0.02
+    assert conv.mean() >= 0.95
+    assert not np.any((droop > 5.0) & conv)  # every fit off by more than 5 deg is flagged

@@ -67,9 +67,10 @@ class View:
         guess from the silhouette (the fit tries other bases too).
     base_from_stem : bool
         Whether the known anchor is where a stem met the leaf in the photo (:func:`photo_view`):
-        a hint the fit starts from, but leaves for another base when the leaf fitted from it
-        does not match the photo and a leaf from another base does, visibly better (a stem
-        that passes behind the blade meets the silhouette away from the base).
+        a hint the fit starts from, but leaves for another base when the outline of the leaf
+        fitted from it is not within tolerance of the photo's and a leaf from another base
+        converges or matches it visibly better (a stem that passes behind the blade meets the
+        silhouette away from the base).
     """
 
     mask: Bool[np.ndarray, "H W"]
@@ -207,10 +208,12 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     if rivals and res.converged:
         res.converged = False
         res.message = "; ".join(m for m in (res.message, rivals) if m)
-    if not res.converged and case.starts is None and any(v.base_from_stem for v in views):
-        # The stem's base is only a hint: fitted from it, the leaf does not match the photo (a
-        # stem passing behind the blade meets the silhouette away from the base), so every
-        # base is tried, and the other fit wins if it converges or matches visibly better.
+    off = any(not q["boundary_px"] <= q["tolerance_px"] for q in res.quality)
+    if off and case.starts is None and any(v.base_from_stem for v in views):
+        # The stem's base is only a hint: fitted from it, the leaf's outline is not within
+        # tolerance of the photo's (a stem passing behind the blade meets the silhouette away
+        # from the base), so every base is tried, and the other fit wins if it converges or
+        # matches visibly better.
         free = [replace(v, base_known=False, base_from_stem=False) if v.base_from_stem else v for v in views]
         other = _fit_case(replace(case, views=free), solver, max_steps)
         other.steps += res.steps

@@ -19,9 +19,11 @@ __all__ = ["FitResult", "render_mask", "iou", "fit_quality", "json_safe", "MAX_B
 
 #: A fit converges when the 90th percentile of the two-sided outline distance (px) is at most
 #: this fraction of the silhouette's mean thickness, or ``MIN_BOUNDARY_PX``, whichever is more,
-#: and at most ``MAX_BOUNDARY_LENGTH`` of the leaf's length in px.
+#: and at most ``MAX_BOUNDARY_LENGTH`` of the leaf's length in px: tan 2.5°, so that an outline
+#: that far off at the leaf's far end tilts its chord by 2.5°, half of what a fit must not be
+#: off by and still say it converged (5°).
 MAX_BOUNDARY_RATIO = 0.25
-MAX_BOUNDARY_LENGTH = 0.02
+MAX_BOUNDARY_LENGTH = math.tan(math.radians(2.5))
 #: Below this outline distance (px) a fit is as close as segmentation and rasterising allow.
 MIN_BOUNDARY_PX = 2.0
 

@@ -111,7 +111,12 @@ def test_independent_side_views_give_finite_traits_near_the_truth(side_fits):
 @pytest.mark.xfail(reason="not yet met: measured droop errors 16.6, 0.9, 58.1, 0.7 deg; tip drop 29, 2, 95, 0.2 % of L; "
                    "the 16.6 and 58.1 deg fits say they converged", strict=False)
 def test_independent_side_views_meet_the_targets(side_fits):
-    droop, drop, conv = _side_errors(side_fits)
+    _assert_side_targets(side_fits)
+
+
+def _assert_side_targets(fits):
+    """Issue 11's side-view targets."""
+    droop, drop, conv = _side_errors(fits)
     assert np.median(droop) <= 2.0 and np.percentile(droop, 90) <= 5.0
     assert np.median(drop) <= 0.02
     assert conv.mean() >= 0.95
@@ -151,8 +156,4 @@ def test_most_independent_side_photos_converge(photo_fits):
 @pytest.mark.xfail(reason="not yet met: droop errors 2.44, 0.88, 1.25, 0.71, 0.26, 0.72, 2.05, 0.42 deg and tip "
                    "drop errors 0.4-2.4 % of L (median 1.65 %) meet them, but 5 of 8 converge", strict=False)
 def test_independent_side_photos_meet_the_targets(photo_fits):
-    droop, drop, conv = _side_errors(photo_fits)
-    assert np.median(droop) <= 2.0 and np.percentile(droop, 90) <= 5.0
-    assert np.median(drop) <= 0.02
-    assert conv.mean() >= 0.95
-    assert not np.any((droop > 5.0) & conv)  # every fit off by more than 5 deg is flagged
+    _assert_side_targets(photo_fits)

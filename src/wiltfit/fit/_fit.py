@@ -201,8 +201,8 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
         yf, codef, nf, lf, rjf = solve_stage(sol, yf[None], a3)
         flat = _finish(sol, lay, template, views, targets, yf[0], codef[0], steps, a3, rjf[0][0], rjf[1][0])
         flat.steps = res.steps = steps = steps + int(nf.sum())
-        gap_wilt = max(outline_distance(m, v.mask) for m, v in zip(res.masks, views))
-        gap_flat = max(outline_distance(m, v.mask) for m, v in zip(flat.masks, views))
+        gap_wilt = _outline_gap(res, views)
+        gap_flat = _outline_gap(flat, views)
         if np.isfinite(lf[0]) and gap_flat <= gap_wilt + VISIBLE_PX:
             res = flat
     if rivals and res.converged:
@@ -217,12 +217,18 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
         free = [replace(v, base_known=False, base_from_stem=False) if v.base_from_stem else v for v in views]
         other = _fit_case(replace(case, views=free), solver, max_steps)
         other.steps += res.steps
-        gap = max(outline_distance(m, v.mask) for m, v in zip(res.masks, views))
-        gap_other = max(outline_distance(m, v.mask) for m, v in zip(other.masks, views))
+        gap = _outline_gap(res, views)
+        gap_other = _outline_gap(other, views)
         if other.converged or gap_other + VISIBLE_PX < gap:
             return other
         res.steps = other.steps
     return res
+
+
+def _outline_gap(res: FitResult, views) -> float:
+    """How far the fitted outline strays from the photos' where it strays most, px, over the
+    views (:func:`outline_distance`)."""
+    return max(outline_distance(m, v.mask) for m, v in zip(res.masks, views))
 
 
 #: Per-joint logit of the flat leaf a top view's fit is compared with: t is 1e-13 and, with

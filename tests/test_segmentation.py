@@ -332,6 +332,44 @@ def test_a_detached_piece_of_the_tip_is_no_stem():
     assert _detached_stem(leaf, fork & (np.arange(300) < 120)[None, :]).any()  # one prong: a stem
 
 
+@pytest.mark.parametrize("gap", [3, 12])
+def test_a_stem_larger_than_its_thin_leaf_is_not_taken_for_the_leaf(gap):
+    """A thin leaf seen edge-on, cut from its stem by a gap, can have fewer pixels than the
+    stem. The largest piece is then a uniform strip running off the image: that is the stem,
+    and the leaf is the piece at its end, which it marks the base of. Before, the stem was
+    taken for the leaf (leafgen's held-out seeds 1217, 1229 and 1234)."""
+    import cv2
+    from scipy import ndimage
+
+    from wiltfit.fit import photo_view
+
+    H, W = 400, 560
+    s = np.linspace(0, 1, 120)
+    arc = np.column_stack([260 + 230 * s, 90 - 30 * np.sin(np.pi * s) + 150 * s**3])
+    widths = 9.0 * (1 - s) ** 0.7 + 1.0
+    leaf = np.zeros((H, W), np.uint8)
+    for (a, b), w in zip(zip(arc[:-1], arc[1:]), widths):
+        cv2.line(leaf, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), 1, max(1, int(round(w))))
+    base = arc[0]
+    away = np.array([-0.5, np.sqrt(0.75)])
+    stem = np.zeros((H, W), np.uint8)
+    top = base + (gap + 5.0) * away
+    cv2.line(stem, tuple(np.round(top).astype(int)), tuple(np.round(base + 600 * away).astype(int)), 1, 9)
+    leaf, stem = leaf.astype(bool), stem.astype(bool) & ~leaf.astype(bool)
+    assert stem.sum() > 1.5 * leaf.sum()
+    rng = np.random.default_rng(gap)
+    img = np.empty((H, W, 3))
+    img[:] = (236, 236, 232)
+    img[stem] = (70, 95, 45)
+    img[leaf] = (45, 105, 40)
+    img = ndimage.gaussian_filter(img, (0.8, 0.8, 0))
+    img = np.clip(np.round(img + rng.normal(0, 3.0, img.shape)), 0, 255).astype(np.uint8)
+    got = segment_leaf(img)
+    assert mask_iou(got, leaf) >= 0.9 and not got[stem].any()
+    v = photo_view(img, px_per_cm=30.0, view="side")
+    assert v.base_from_stem and np.hypot(*(np.asarray(v.camera.anchor) - base)) <= 10.0
+
+
 @pytest.mark.parametrize("stem_width", [11, 14])
 def test_a_stem_as_thick_as_a_leaf_seen_edge_on_is_cut_off(stem_width):
     """A leaf seen edge-on (12 px) is no thicker than its stem: the stem is still told apart by

@@ -994,9 +994,7 @@ def segment_leaf_with_stem(
     elif component == "all":
         return mask, mask
     else:
-        sizes = np.bincount(lab.ravel(), minlength=n + 1)
-        sizes[0] = 0
-        leaf = lab == int(np.argmax(sizes))
+        leaf = lab == _largest_blade(lab, n, unlike)
     whole = leaf
     if remove_stem:
         box = (0, 0, w, h) if roi is None else _check_roi(roi, h, w)
@@ -1011,8 +1009,67 @@ def segment_leaf_with_stem(
 
 
 #: px: a stem whose junction with the leaf blurred into a gap (or a brown stem, unlike the
-#: backdrop but not green) is taken up to this far from the leaf.
+#: backdrop but not green) is taken up to this far from the leaf, or up to
+#: ``_STEM_GAP_WIDTHS`` of its own widths where that is farther.
 _STEM_GAP_PX = 5.0
+_STEM_GAP_WIDTHS = 3.0
+_STEM_GAP_MAX_PX = 60.0
+#: A stem's widest point along its centreline is at most this many times its median width (a
+#: blade, even edge-on, narrows toward its tip).
+_STEM_UNIFORM = 1.3
+
+
+def _stem_piece(part: np.ndarray, obstacles: np.ndarray | None = None) -> float:
+    """The width (px) of ``part`` if it is a stem seen on its own: long and thin (at least
+    ``_STEM_MIN_ELONGATION`` of its widths along its centreline) and leading away, to the
+    image border or into an obstacle; 0 if it is not."""
+    from scipy import ndimage
+    from skimage.morphology import skeletonize
+
+    v, u = np.nonzero(part)
+    if v.size < 20:
+        return 0.0
+    sub = np.pad(part[v.min() : v.max() + 1, u.min() : u.max() + 1], 1)
+    width = 2.0 * float(ndimage.distance_transform_edt(sub).max())
+    if float(skeletonize(sub).sum()) < _STEM_MIN_ELONGATION * max(width, 1.0):
+        return 0.0
+    h, w = part.shape
+    border = v.min() <= 1 or u.min() <= 1 or v.max() >= h - 2 or u.max() >= w - 2
+    into = obstacles is not None and bool((ndimage.binary_dilation(part, structure=_EIGHT, iterations=2) & obstacles).any())
+    return max(width, 1.0) if (border or into) else 0.0
+
+
+def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:
+    """The label of the leaf among a mask's components: the largest, unless the largest is a
+    stem on its own (a uniform strip leading off the image or into a pot) whose end lies near
+    a smaller piece that is not one. The stem of a thin edge-on leaf, cut from it by a blurred
+    junction, can outweigh the blade."""
+    from scipy import ndimage
+    from skimage.morphology import skeletonize
+
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    sizes[0] = 0
+    order = [int(k) for k in np.argsort(-sizes) if sizes[k] > 0]
+    big = order[0]
+    if len(order) < 2:
+        return big
+    part = lab == big
+    width = _stem_piece(part, None if unlike is None else _obstacles(unlike, part))
+    if not width:
+        return big
+    sk = skeletonize(part)
+    w_sk = 2.0 * ndimage.distance_transform_edt(part)[sk]
+    if w_sk.size == 0 or float(w_sk.max()) > _STEM_UNIFORM * float(np.median(w_sk)):
+        return big
+    near = max(2.0 * _STEM_GAP_PX, _STEM_GAP_WIDTHS * width)
+    d = ndimage.distance_transform_edt(~part)
+    for k in order[1:]:
+        if sizes[k] < 0.1 * sizes[big]:
+            break
+        other = lab == k
+        if float(d[other].min()) <= near and not _stem_piece(other):
+            return k
+    return big
 
 
 def _detached_stem(leaf: np.ndarray, other: np.ndarray, obstacles: np.ndarray | None = None) -> np.ndarray:
@@ -1021,37 +1078,30 @@ def _detached_stem(leaf: np.ndarray, other: np.ndarray, obstacles: np.ndarray | 
 
     ``other`` is foreground that is not the leaf: other pieces of the mask, and on a uniform
     backdrop whatever is clearly unlike it (a brown or grey stem is not green). The stem is its
-    largest piece within ``_STEM_GAP_PX`` of the leaf that is long and thin (at least
+    largest piece within ``_STEM_GAP_PX`` of the leaf, or ``_STEM_GAP_WIDTHS`` of its own
+    widths (at most ``_STEM_GAP_MAX_PX``), that is long and thin (at least
     ``_STEM_MIN_ELONGATION`` of its widths long) and leads away, as :func:`remove_stem`'s stems
     do: to the image border or into an obstacle (a pot, a tray). A pot or a speck is not thin,
     and a piece of the leaf's own thin tip, cut off by the segmentation, ends freely. A stem
     that meets the leaf in more than one place is not taken.
     """
     from scipy import ndimage
-    from skimage.morphology import skeletonize
 
     out = np.zeros_like(leaf)
     if not other.any():
         return out
     d_leaf = ndimage.distance_transform_edt(~leaf)
     lab, n = ndimage.label(other, structure=_EIGHT)
-    near = np.unique(lab[(d_leaf <= _STEM_GAP_PX) & (lab > 0)])
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
     best, size = 0, 0
-    for k in near:
+    for k in np.unique(lab[(d_leaf <= _STEM_GAP_MAX_PX) & (lab > 0)]):
+        if sizes[k] < 20 or sizes[k] <= size:
+            continue
         part = lab == k
-        n_px = int(part.sum())
-        if n_px < 20 or n_px <= size:
+        width = _stem_piece(part, obstacles)
+        if not width or float(d_leaf[part].min()) > max(_STEM_GAP_PX, _STEM_GAP_WIDTHS * width):
             continue
-        v, u = np.nonzero(part)
-        sub = part[v.min() : v.max() + 1, u.min() : u.max() + 1]
-        width = 2.0 * float(ndimage.distance_transform_edt(np.pad(sub, 1)).max())
-        if float(skeletonize(sub).sum()) < _STEM_MIN_ELONGATION * max(width, 1.0):
-            continue
-        border = (v.min() <= 1 or u.min() <= 1 or v.max() >= leaf.shape[0] - 2 or u.max() >= leaf.shape[1] - 2)
-        into = obstacles is not None and bool((ndimage.binary_dilation(part, structure=_EIGHT, iterations=2) & obstacles).any())
-        if not (border or into):
-            continue
-        best, size = k, n_px
+        best, size = int(k), int(sizes[k])
     if not best:
         return out
     part = lab == best

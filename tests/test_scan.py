@@ -342,3 +342,23 @@ def test_the_secondary_veins_tell_the_tip_of_a_symmetric_leaf(toward_right):
     assert info["rule"] == "veins"
     assert (tip[0] > base[0]) == toward_right
     assert abs(info["vein_slant"]) >= 0.1
+
+
+@pytest.mark.parametrize("seed", [1200, 1233])
+def test_base_and_tip_of_independent_scans_that_once_went_wrong(seed):
+    """Two of leafgen's scans whose templates were wrong, found by the side-view fits they
+    spoiled (11.5 and 12.4 degrees off, both reporting converged):
+    - 1200, a notched lanceolate leaf: its mirror axis was found askew and left the blade on
+      one side, and the tip was put there, half the length from the truth;
+    - 1233, a cordate leaf whose sinus (2.5 % of the length deep) is too shallow to tell the base
+      by itself: the veins told the end, and the base was put on a lobe beside the sinus.
+    """
+    import leafgen
+
+    from wiltfit.segmentation import segment_leaf
+
+    case = leafgen.make_case(seed, view="side", image_size=(960, 720), px_per_cm=40.0)
+    base, tip, _ = find_base_tip(segment_leaf(case.scan), case.scan)
+    length = np.linalg.norm(case.scan_base_px - case.scan_tip_px)
+    assert np.linalg.norm(base - case.scan_base_px) <= 0.05 * length
+    assert np.linalg.norm(tip - case.scan_tip_px) <= 0.05 * length

@@ -57,6 +57,10 @@ _SINUS_DEPTH = 0.03
 # The bottom of a sinus: the middle of the boundary stretch within this fraction of the
 # leaf's length of its deepest point.
 _SINUS_FLAT = 0.005
+#: Once another rule has told the base's end, a notch at least this deep (as a fraction of the
+#: leaf's length) within ``_NOTCH_NEAR`` of the end's extreme point holds the base.
+_NOTCH_DEPTH = 0.015
+_NOTCH_NEAR = 0.15
 # ... and a petiole stub, told by its colour, is looked for within this fraction of it.
 _SINUS_STUB = 0.03
 # Petiole colour: an end whose greenness is below _BROWN of the blade's is brown or woody; the
@@ -338,6 +342,15 @@ def find_base_tip(
             decided = int(np.argmax(area))
             info["rule"] = "blunt"
         base_end = ends[decided] if stalk_end is None else stalk_end
+        if stalk_end is None:
+            # a shallow sinus at the base's end (a cordate base too shallow to decide the end
+            # by itself): the base is at its bottom, not on a lobe beside it
+            near = np.flatnonzero(np.linalg.norm(contour - base_end, axis=1) < _NOTCH_NEAR * length)
+            d_near = _hull_depth(contour[near], hull)
+            if near.size and float(d_near.max()) >= _NOTCH_DEPTH * length:
+                deep = near[d_near >= d_near.max() - _SINUS_FLAT * length]
+                base_end = _middle_of_run(contour, deep, near[int(np.argmax(d_near))])
+                info["notch"] = True
 
     # Cut the petiole off: the thin part of the leaf at the base end.
     r = max(2, int(round(0.1 * float(edt.max()))))
@@ -377,6 +390,11 @@ def find_base_tip(
         # nearly symmetric, and its tip is where the mirror axis leaves the blade (on a rounded
         # tip the farthest point wanders with the pixels).
         tip = _axis_exit(bcont, c_sym, d_sym, base)
+        # a mirror axis found askew (a notched or lopsided blade) leaves it on a side: the tip
+        # is at the leaf's far end
+        reach = float(np.linalg.norm(bcont - base, axis=1).max())
+        if float(np.linalg.norm(tip - base)) < _AXIS_EXIT_REACH * reach:
+            tip = _far_tip(blade, bcont, base)
     else:
         tip = _far_tip(blade, bcont, base)
     info["petiole"] = petiole
@@ -387,6 +405,10 @@ def find_base_tip(
 #: A petiole is a stalk with nearly parallel sides: its area at least this fraction of its
 #: length times its width (a tapering tip or lobe is about half).
 _PETIOLE_FILL = 0.7
+
+#: A tip where the mirror axis leaves the blade is taken if it is at least this fraction of the
+#: blade's greatest reach from the base.
+_AXIS_EXIT_REACH = 0.85
 
 
 def _petiole_end(mask: np.ndarray):

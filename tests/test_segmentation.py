@@ -332,12 +332,13 @@ def test_a_detached_piece_of_the_tip_is_no_stem():
     assert _detached_stem(leaf, fork & (np.arange(300) < 120)[None, :]).any()  # one prong: a stem
 
 
-@pytest.mark.parametrize("gap", [3, 12])
+@pytest.mark.parametrize("gap", [3, 12, 40])
 def test_a_stem_larger_than_its_thin_leaf_is_not_taken_for_the_leaf(gap):
     """A thin leaf seen edge-on, cut from its stem by a gap, can have fewer pixels than the
     stem. The largest piece is then a uniform strip running off the image: that is the stem,
-    and the leaf is the piece at its end, which it marks the base of. Before, the stem was
-    taken for the leaf (leafgen's held-out seeds 1217, 1229 and 1234)."""
+    and the leaf is the piece near its end, whose base it marks up to three of its widths away.
+    Before, the stem was taken for the leaf (leafgen's held-out seeds 1217, 1229, 1234 and,
+    with a gap of 35 px, 1422)."""
     import cv2
     from scipy import ndimage
 
@@ -367,7 +368,10 @@ def test_a_stem_larger_than_its_thin_leaf_is_not_taken_for_the_leaf(gap):
     got = segment_leaf(img)
     assert mask_iou(got, leaf) >= 0.9 and not got[stem].any()
     v = photo_view(img, px_per_cm=30.0, view="side")
-    assert v.base_from_stem and np.hypot(*(np.asarray(v.camera.anchor) - base)) <= 10.0
+    if gap + 5.0 <= 3 * 9:
+        assert v.base_from_stem and np.hypot(*(np.asarray(v.camera.anchor) - base)) <= 10.0
+    else:
+        assert not v.base_from_stem  # too far to say where the base is
 
 
 @pytest.mark.parametrize("stem_width", [11, 14])

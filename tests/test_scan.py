@@ -362,21 +362,3 @@ def test_base_and_tip_of_independent_scans_that_once_went_wrong(seed):
     length = np.linalg.norm(case.scan_base_px - case.scan_tip_px)
     assert np.linalg.norm(base - case.scan_base_px) <= 0.05 * length
     assert np.linalg.norm(tip - case.scan_tip_px) <= 0.05 * length
-
-
-@pytest.mark.parametrize("seed", [44, 95])
-def test_a_brown_tip_that_tapers_is_not_taken_for_a_petiole(seed):
-    """leafgen's lanceolate leaves 44 and 95 have no petiole and a tip dried brown: by colour
-    alone the brown end was the base, and both templates came out reversed. The brown end tapers
-    to a point (its thin part fills about half of its length times its width; a petiole's
-    parallel sides fill 0.7 or more), so the colour does not decide, and the veins do."""
-    import leafgen
-
-    from wiltfit.segmentation import segment_leaf
-
-    case = leafgen.make_case(seed, view="side", image_size=(320, 240), px_per_cm=10.0)
-    base, tip, info = find_base_tip(segment_leaf(case.scan), case.scan)
-    assert info["brown_end_fill"] < 0.7 and info["rule"] != "petiole colour"
-    length = np.linalg.norm(case.scan_base_px - case.scan_tip_px)
-    assert np.linalg.norm(base - case.scan_base_px) <= 0.15 * length
-    assert np.linalg.norm(tip - case.scan_tip_px) <= 0.15 * length

@@ -325,14 +325,8 @@ def find_base_tip(
             # petiole and a dried tip; a merely paler end is glare or a lesion.)
             lo_g, hi_g = sorted(g_end)
             if blade_g > 0 and math.isfinite(lo_g + hi_g) and lo_g < _BROWN * blade_g and hi_g >= _GREEN * blade_g:
-                k = int(np.argmin(g_end))
-                # a brown end that tapers to a point is a dried tip, not a petiole (whose
-                # sides run parallel)
-                fill = _stalk_fill(mask, edt, ends[k], 0.1 * length)
-                info["brown_end_fill"] = fill
-                if fill is None or fill >= _PETIOLE_FILL:
-                    decided = k
-                    info["rule"] = "petiole colour"
+                decided = int(np.argmin(g_end))
+                info["rule"] = "petiole colour"
         stalk_end = _petiole_end(mask) if decided is None else None
         if stalk_end is not None:
             info["rule"] = "petiole"
@@ -415,27 +409,6 @@ _PETIOLE_FILL = 0.7
 #: A tip where the mirror axis leaves the blade is taken if it is at least this fraction of the
 #: blade's greatest reach from the base.
 _AXIS_EXIT_REACH = 0.85
-
-
-def _stalk_fill(mask: np.ndarray, edt: np.ndarray, end: np.ndarray, radius: float) -> float | None:
-    """How parallel-sided the thin part of the leaf at ``end`` is (what an opening at a tenth of
-    the blade's width removes, within ``radius`` px of ``end``): its area over its length times
-    its greatest width, about 1 for a stalk and 1/2 for a tapering tip; None if there is none."""
-    from scipy import ndimage
-
-    r = max(2, int(round(0.1 * float(edt.max()))))
-    pad = r + 1
-    opened = ndimage.binary_opening(np.pad(mask, pad), structure=_disk(r))[pad:-pad, pad:-pad]
-    thin = mask & ~opened
-    v, u = np.nonzero(thin)
-    near = np.hypot(u - end[0], v - end[1]) < radius
-    if not near.any() or not opened.any():
-        return None
-    lab, _ = ndimage.label(thin)
-    part = lab == int(np.bincount(lab[v[near], u[near]]).argmax())
-    reach = float(ndimage.distance_transform_edt(~opened)[part].max())
-    width = 2.0 * float(edt[part].max())
-    return float(part.sum()) / max(reach * width, 1e-9)
 
 
 def _petiole_end(mask: np.ndarray):

@@ -177,8 +177,8 @@ def test_independent_clouds_give_finite_traits_near_the_truth(held_out):
 
 
 @pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 5000-5029 "
-                   "measured droop |error| median 1.0 deg, p90 7.4 deg, max 60 deg (base and tip swapped); tip drop "
-                   "median 1.8 % of the length; vein droop median 6.1 deg; RMS 2.0x the noise (median), 7.6x (max)",
+                   "measured droop |error| median 0.8 deg, p90 4.0 deg, max 12.3 deg; tip drop median 1.2 % of "
+                   "the length; vein droop median 3.7 deg; RMS 1.9x the noise (median), 15x (max)",
                    strict=False)
 def test_independent_clouds_meet_the_targets(held_out):
     d = np.abs([r["droop_err_deg"] for r in held_out])

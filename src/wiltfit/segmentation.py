@@ -1042,8 +1042,9 @@ def _stem_piece(part: np.ndarray, obstacles: np.ndarray | None = None) -> float:
 def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:
     """The label of the leaf among a mask's components: the largest, unless the largest is a
     stem on its own (a uniform strip leading off the image or into a pot) that comes within
-    ``_STEM_GAP_MAX_PX`` of a smaller piece that is not one. The stem of a thin edge-on leaf, cut from it by a blurred
-    junction, can outweigh the blade."""
+    ``_STEM_GAP_MAX_PX`` of a smaller piece that is not one. The stem of a thin edge-on leaf,
+    cut from it by a blurred junction, can outweigh the blade, and the blade's thin start may
+    be lost to the segmentation, so its piece may begin some way off."""
     from scipy import ndimage
     from skimage.morphology import skeletonize
 
@@ -1061,14 +1062,12 @@ def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:
     w_sk = 2.0 * ndimage.distance_transform_edt(part)[sk]
     if w_sk.size == 0 or float(w_sk.max()) > _STEM_UNIFORM * float(np.median(w_sk)):
         return big
-    # the blade's thin base may be lost to the segmentation: its piece may start some way off
-    near = _STEM_GAP_MAX_PX
     d = ndimage.distance_transform_edt(~part)
     for k in order[1:]:
         if sizes[k] < 0.1 * sizes[big]:
             break
         other = lab == k
-        if float(d[other].min()) <= near and not _stem_piece(other):
+        if float(d[other].min()) <= _STEM_GAP_MAX_PX and not _stem_piece(other):
             return k
     return big
 

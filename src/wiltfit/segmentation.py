@@ -1055,7 +1055,10 @@ def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:
     if len(order) < 2:
         return big
     part = lab == big
-    width = _stem_piece(part, None if unlike is None else _obstacles(unlike, part))
+    # a pot is looked for (a full-image opening) only for a strip that does not reach the border
+    width = _stem_piece(part)
+    if not width and unlike is not None:
+        width = _stem_piece(part, _obstacles(unlike, part))
     if not width:
         return big
     sk = skeletonize(part)

@@ -230,3 +230,40 @@ def test_eq1_cases_fitted_with_a_scan_template_and_no_base_get_the_traits(scan_t
     assert np.median(droop) <= 3.0
     assert np.max(droop) <= 8.0
     assert np.median(drop) <= 0.04
+
+
+def test_every_step_budget_shares_one_compiled_solve():
+    a, b = get_solver("levenberg-marquardt", 30), get_solver("levenberg-marquardt", 60)
+    assert a is not b and a.max_steps == 30 and b.max_steps == 60
+    assert a._solve is b._solve
+
+
+@pytest.mark.parametrize("budget", [1, 4, 200])
+def test_a_traced_step_budget_stops_where_a_static_max_steps_does(budget):
+    import jax
+    import lineax as lx
+    import optimistix as optx
+
+    from wiltfit.fit._objective import _Budgeted
+
+    def rosenbrock(y, args):
+        return jnp.stack([10.0 * (y[1] - y[0] ** 2), 1.0 - y[0]])
+
+    lm = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8, linear_solver=lx.Normal(lx.Cholesky()))
+    y0 = jnp.array([-1.2, 1.0])
+    plain = optx.least_squares(rosenbrock, lm, y0, max_steps=budget, throw=False)
+
+    @jax.jit
+    def budgeted(n):
+        s = optx.least_squares(lambda y, ab: rosenbrock(y, ab[0]), _Budgeted(lm, lm.rtol, lm.atol, lm.norm), y0,
+                               args=(None, n), max_steps=256, throw=False)
+        return s.value, s.result, s.stats["num_steps"]
+
+    value, result, steps = budgeted(jnp.asarray(budget))
+    assert int(steps) == int(plain.stats["num_steps"])
+    assert result == plain.result
+    np.testing.assert_allclose(np.asarray(value), np.asarray(plain.value), rtol=0, atol=1e-12)
+    if budget < 10:  # out of steps, as optimistix says it
+        assert result == optx.RESULTS.nonlinear_max_steps_reached
+    else:
+        assert result == optx.RESULTS.successful and np.allclose(np.asarray(value), [1.0, 1.0])

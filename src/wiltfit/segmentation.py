@@ -84,10 +84,28 @@ _STEM_MAX_TURN_DEG = 35.0
 _EIGHT = np.ones((3, 3), bool)
 
 
+_LAB_LAST: list = []  # [(key, lab)] of the last image converted
+
+
 def _lab(image: np.ndarray) -> np.ndarray:
+    """``rgb2lab(image)``, read-only. The last image's is kept: one photo's segmentation asks
+    for it several times (greenness, the backdrop's distance, the shadow test), and a 960x720
+    conversion costs about 0.1 s, its key (a hash of the pixels) 2 ms."""
+    import hashlib
+
     from skimage.color import rgb2lab
 
-    return rgb2lab(image)
+    img = np.ascontiguousarray(image)
+    if img.size < 4096:  # a colour or two: not worth keeping
+        return rgb2lab(img)
+    key = (img.shape, img.dtype.str, hashlib.blake2b(img.data, digest_size=16).digest())
+    last = _LAB_LAST[-1] if _LAB_LAST else None  # one read: threads of a batch share it
+    if last is not None and last[0] == key:
+        return last[1]
+    lab = rgb2lab(img)
+    lab.setflags(write=False)
+    _LAB_LAST[:] = [(key, lab)]
+    return lab
 
 
 def green_index(image: UInt8[np.ndarray, "H W 3"]) -> Float[np.ndarray, "H W"]:

@@ -287,8 +287,11 @@ def score_starts(sol, Y: np.ndarray, args) -> np.ndarray:
 
 
 def solve_stage(sol, Y0: np.ndarray, args):
-    """One stage on every track (a stage out of steps hands on where it got to)."""
-    y, code, n, loss, r, J = (np.asarray(x) for x in sol.solve(jnp.asarray(Y0), args))
+    """One stage on every track (a stage out of steps hands on where it got to), one track at a
+    time: every stage and step budget then runs one compiled program (a batch of 4 starts was
+    a program of its own, to compile and to load, for no less work on a CPU)."""
+    outs = [[np.asarray(x) for x in sol.solve(jnp.asarray(Y0[i : i + 1]), args)] for i in range(len(Y0))]
+    y, code, n, loss, r, J = (np.concatenate([o[k] for o in outs]) for k in range(6))
     return y, code, n.astype(int), loss, (r, J)
 
 

@@ -213,6 +213,83 @@ _JACOBIAN = jax.jit(jax.jacfwd(_residual_unscaled))
 _WORLD = jax.jit(world_vertices, static_argnums=(2, 3))
 
 
+class _Budgeted(optx.AbstractLeastSquaresSolver):
+    """A least-squares solver that stops after ``args[1]`` steps, a traced number: one compiled
+    loop serves every step budget (optimistix's ``max_steps`` is static, and each value of it
+    was a program of its own to compile and to load). Out of budget, the outcome is
+    optimistix's ``nonlinear_max_steps_reached``, as with ``max_steps``; the iterates are the
+    inner solver's."""
+
+    inner: optx.AbstractLeastSquaresSolver
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    norm: object = eqx.field(static=True)
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        return self.inner.init(fn, y, args, options, f_struct, aux_struct, tags), jnp.array(0)
+
+    def step(self, fn, y, args, options, state, tags):
+        inner, k = state
+        y, inner, aux = self.inner.step(fn, y, args, options, inner, tags)
+        return y, (inner, k + 1), aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        inner, k = state
+        done, result = self.inner.terminate(fn, y, args, options, inner, tags)
+        spent = k >= args[1]
+        result = optx.RESULTS.where(done, result, optx.RESULTS.where(spent, optx.RESULTS.nonlinear_max_steps_reached, result))
+        return done | spent, result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return self.inner.postprocess(fn, y, aux, args, options, state[0], tags, result)
+
+
+#: The static step limit of the compiled loop; a budget up to it is traced (``Solver.max_steps``
+#: above it compiles a loop of its own).
+STEP_CAP = 256
+
+_SOLVE_PROGRAMS: dict = {}
+
+
+def _solve_program(solver, name, rtol, atol, cap: int):
+    """The compiled, batched solve of one solver setting, shared by every step budget."""
+    key = (name if name is not None else id(solver), float(rtol), float(atol), int(cap))
+    if key in _SOLVE_PROGRAMS:
+        return _SOLVE_PROGRAMS[key]
+    budgeted = isinstance(solver, optx.AbstractLeastSquaresSolver)
+    if budgeted:
+        solver = _Budgeted(solver, solver.rtol, solver.atol, solver.norm)
+
+    def solve(y0, args, budget):
+        J = jax.jacfwd(lambda y: residual(y, args))(y0)
+        col = jnp.linalg.norm(J, axis=0)
+        col = jnp.where(jnp.isfinite(col), col, 1.0)
+        col = jnp.clip(col, 1e-3 * jnp.maximum(jnp.max(col), 1e-12), None)
+        a = eqx.tree_at(lambda x: x.colscale, args, col)
+        if budgeted:
+            sol = optx.least_squares(lambda y, ab: residual(y, ab[0]), solver, y0 * col, args=(a, budget),
+                                     max_steps=cap, throw=False)
+        else:  # a minimiser (BFGS): its loop is compiled for its own max_steps (cap)
+            sol = optx.least_squares(residual, solver, y0 * col, args=a, max_steps=cap, throw=False)
+        r = residual(sol.value, a)
+        code = jnp.select(
+            [sol.result == optx.RESULTS.successful, sol.result == optx.RESULTS.nonlinear_max_steps_reached,
+             sol.result == optx.RESULTS.nonfinite, sol.result == optx.RESULTS.singular],
+            [0, 1, 2, 3], 4,
+        )
+        y = sol.value / col
+        # the residual and its Jacobian at the solution, in unscaled parameters (for the
+        # standard errors): part of this program, not two more to compile
+        J_y = jax.jacfwd(lambda yy: residual(yy * col, a))(y)
+        return y, code, sol.stats["num_steps"], jnp.sum(r * r), r, J_y
+
+    prog = jax.jit(jax.vmap(solve, in_axes=(0, None, None)))
+    if name is not None:  # a named setting: kept on disk for later processes
+        prog = Persistent(prog, f"solve-{name}-cap{cap}-{rtol}-{atol}")
+    _SOLVE_PROGRAMS[key] = (prog, budgeted)
+    return prog, budgeted
+
+
 class Solver:
     """Compiled programs for one solver setting, shared by every template, photo and stage.
 
@@ -226,6 +303,8 @@ class Solver:
     Levenberg–Marquardt (the default) stops after an accepted step that changes every
     (column-scaled) parameter by less than ``atol + rtol |y_i|`` and every residual by less than
     ``atol + rtol |r_k|`` (optimistix's Cauchy test, max norm), or after ``max_steps`` steps.
+    Every ``max_steps`` up to :data:`STEP_CAP` shares one compiled program (the budget is
+    traced) for each batch size of starts.
 
     A subclass may replace :meth:`solve` alone (same arguments, same returns) and be passed as
     ``solver=`` to :func:`wiltfit.fit.fit_views`: every stage, start and result then runs as
@@ -242,29 +321,10 @@ class Solver:
             solver = _SOLVERS[solver](rtol, atol)
         self.max_steps = int(max_steps)
         self.rtol, self.atol = float(rtol), float(atol)
-
-        def solve(y0, args):
-            J = jax.jacfwd(lambda y: residual(y, args))(y0)
-            col = jnp.linalg.norm(J, axis=0)
-            col = jnp.where(jnp.isfinite(col), col, 1.0)
-            col = jnp.clip(col, 1e-3 * jnp.maximum(jnp.max(col), 1e-12), None)
-            a = eqx.tree_at(lambda x: x.colscale, args, col)
-            sol = optx.least_squares(residual, solver, y0 * col, args=a, max_steps=self.max_steps, throw=False)
-            r = residual(sol.value, a)
-            code = jnp.select(
-                [sol.result == optx.RESULTS.successful, sol.result == optx.RESULTS.nonlinear_max_steps_reached,
-                 sol.result == optx.RESULTS.nonfinite, sol.result == optx.RESULTS.singular],
-                [0, 1, 2, 3], 4,
-            )
-            y = sol.value / col
-            # the residual and its Jacobian at the solution, in unscaled parameters (for the
-            # standard errors): part of this program, not two more to compile
-            J_y = jax.jacfwd(lambda yy: residual(yy * col, a))(y)
-            return y, code, sol.stats["num_steps"], jnp.sum(r * r), r, J_y
-
-        self._solve = jax.jit(jax.vmap(solve, in_axes=(0, None)))
-        if name is not None:  # a named setting: kept on disk for later processes
-            self._solve = Persistent(self._solve, f"solve-{name}-{self.max_steps}-{rtol}-{atol}")
+        budgeted = isinstance(solver, optx.AbstractLeastSquaresSolver)
+        cap = max(self.max_steps, STEP_CAP) if budgeted else self.max_steps
+        self._solve, _ = _solve_program(solver, name, rtol, atol, cap)
+        self._budget = jnp.asarray(self.max_steps, dtype=jnp.int32)
         self.loss = _LOSS
         self.residual = _RESIDUAL
         self.jacobian = _JACOBIAN
@@ -273,7 +333,7 @@ class Solver:
     def solve(self, y0, args):
         """``(y, code, steps, cost, residual, jacobian)``, each batched, of the solves from
         ``y0 (B, p)``."""
-        return self._solve(y0, args)
+        return self._solve(y0, args, self._budget)
 
 
 _SOLVER_CACHE: dict = {}

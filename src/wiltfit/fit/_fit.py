@@ -34,7 +34,7 @@ from ..residual import ViewTarget
 from ._objective import OUTCOMES, STAGES, get_solver, make_args
 from ._result import FitResult, fit_quality, iou, outline_distance, render_mask
 from ._starts import candidates, centreline, pick_diverse
-from ._template import N_POSE, OFFSET_PX, Layout
+from ._template import N_POSE, OFFSET_PX, Layout, dt_dz
 
 __all__ = ["View", "fit_views", "fit_photo", "photo_view", "fit_series", "fit_batch", "guess_base", "N_TRACKS"]
 
@@ -305,16 +305,16 @@ def _restart_veins(lay: Layout, y) -> np.ndarray:
 _LAYOUTS: dict = {}
 
 
-def layout_of(template, n_views: int, offset_dim: int = 2) -> Layout:
-    """The template's :class:`Layout` (built once per template, number of views and kind of
-    base offset)."""
+def layout_of(template, n_views: int, offset_dim: int = 2, fold_up: float = 0.0) -> Layout:
+    """The template's :class:`Layout` (built once per template, number of views, kind of base
+    offset and ``fold_up``)."""
     import weakref
 
-    key = (id(template), n_views, offset_dim)
+    key = (id(template), n_views, offset_dim, float(fold_up))
     ent = _LAYOUTS.get(key)
     if ent is not None and ent[0]() is template:
         return ent[1]
-    lay = Layout(template, n_views, offset_dim=offset_dim)
+    lay = Layout(template, n_views, offset_dim=offset_dim, fold_up=fold_up)
     try:
         ref = weakref.ref(template)
     except TypeError:  # not weak-referenceable: keep it alive with its layout
@@ -427,14 +427,13 @@ def standard_errors(lay: Layout, y, r, J, n_joints: int, scale: float):
     undetermined = np.any(np.abs(null) > 1e-3, axis=1) if null.size else np.zeros(n_par, dtype=bool)
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
     sd = np.where(undetermined, np.nan, sd)
-    # t = sigmoid(basis @ coef + delta): d t / d y by the chain rule
+    # t = t_of_z(basis @ coef + delta): d t / d y by the chain rule
     z = lay.z_of(y)
-    tz = 1 / (1 + np.exp(-z))
-    dt_dz = tz * (1 - tz)
+    dt = dt_dz(z, np.asarray(lay.arrays.t_up))
     c0 = lay.coef_start
     Jt = np.zeros((z.size, n_par))
-    Jt[:, c0 : c0 + lay.n_coef] = lay.basis * dt_dz[:, None]
-    Jt[:, c0 + lay.n_coef :] = np.diag(dt_dz)
+    Jt[:, c0 : c0 + lay.n_coef] = lay.basis * dt[:, None]
+    Jt[:, c0 + lay.n_coef :] = np.diag(dt)
     t_var = np.einsum("ip,pq,iq->i", Jt, cov, Jt)
     used = np.abs(Jt) > 0
     t_und = (used & undetermined[None, :]).any(axis=1)

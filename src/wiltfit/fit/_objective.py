@@ -37,7 +37,7 @@ from ..deform import skin
 from ..kinematics import pose
 from ..residual import POINT_UNIT_CM, PointTarget, point_residual, silhouette_residual
 from ._export import Persistent
-from ._template import N_POSE, OFFSET_PX, TemplateArrays
+from ._template import N_POSE, OFFSET_PX, TemplateArrays, t_of_z
 
 __all__ = ["Stage", "FitArgs", "residual", "world_vertices", "Solver", "get_solver", "make_args", "STAGES", "OUTCOMES"]
 
@@ -130,7 +130,7 @@ def world_vertices(y, tpl: TemplateArrays, n_views: int, offset_dim: int = 2):
     p, off, coef, delta = _split(y, n_views, tpl.basis.shape[1], offset_dim)
     R = leaf_rotation(jnp.rad2deg(p[0]), jnp.rad2deg(p[1]), jnp.rad2deg(p[2]))
     scale = jnp.exp(p[3])
-    t = jax.nn.sigmoid(tpl.basis @ coef + delta)
+    t = t_of_z(tpl.basis @ coef + delta, tpl.t_up)
     P, Rj = pose(tpl.rest, tpl.parent, t, down=gravity_in_leaf(R))
     verts = skin(P, Rj, tpl.rest, tpl.vertices, tpl.bind_joints, tpl.bind_weights)
     return scale * verts @ R.T, off, t, scale * P @ R.T

@@ -37,7 +37,7 @@ from ._result import FitResult
 from ._starts import BENDS_RISING, BENDS_UNIFORM, pick_diverse, profiles
 from ._template import N_POSE
 
-__all__ = ["fit_points", "point_distances", "CLOUD_STAGES", "MAX_MEDIAN_LENGTH", "MIN_COVERAGE"]
+__all__ = ["fit_points", "point_distances", "CLOUD_STAGES", "FOLD_UP", "MAX_MEDIAN_LENGTH", "MIN_COVERAGE"]
 
 #: The cloud fit's stages: the photo fit's, without a roll prior (a cloud shows the roll, and
 #: a mirror image is a roll of 180°) and with the robust scale (in POINT_UNIT_CM) of each.
@@ -71,6 +71,11 @@ SCORE_POINTS = 256
 FIT_POINTS = 1024
 #: Inclinations tried about each profile's (deg).
 INCLINE_STEPS = (-15.0, 0.0, 15.0)
+#: How far below 0 a side vein's ``t`` may go (``Layout``'s ``fold_up``): a half-blade folded
+#: up along the midrib by up to about 18 degrees per joint, a V-fold, which a cloud shows and
+#: eq. (1) (which only turns toward straight down) cannot bend. A photo's fit keeps eq. (1)'s
+#: range: one silhouette does not tell a fold up from one down.
+FOLD_UP = 0.5
 
 
 def _inliers(xyz: np.ndarray, k: int = 8) -> np.ndarray:
@@ -240,7 +245,7 @@ def fit_points(
         )
     sol = get_solver(solver, max_steps, rtol=CLOUD_TOL, atol=CLOUD_TOL)
     sol1 = get_solver(solver, min(max_steps, STAGE1_STEPS), rtol=CLOUD_TOL, atol=CLOUD_TOL)
-    lay = layout_of(template, 1, offset_dim=3)
+    lay = layout_of(template, 1, offset_dim=3, fold_up=FOLD_UP)
     good = _inliers(xyz)
     core = xyz[good]
     bases = _base_candidates(core, base, L)

@@ -9,9 +9,14 @@ prior on them, placeholder faces are never nearest to anything, placeholder poin
 The parameter vector ``y`` is, in order: the pose (azimuth, inclination, roll in radians, log
 scale), the base pixel's offset in each view (in units of ``OFFSET_PX`` px), the profile
 coefficients and the per-joint corrections ``delta``. Per-joint wilting is
-``t = sigmoid(basis @ coef + delta)``, in [0, 1] by construction: the basis is a quadratic in
-the arc position along the midvein, one shared quadratic for every other vein plus an offset
-per vein.
+``t = sigmoid(z) - t_up * sigmoid(-z - UP_SHIFT)`` of ``z = basis @ coef + delta``: the basis is
+a quadratic in the arc position along the midvein, one shared quadratic for every other vein
+plus an offset per vein. With ``t_up = 0`` (every joint of a photo's fit) ``t`` is eq. (1)'s, in
+[0, 1] by construction. A point cloud's side-vein joints have ``t_up > 0``: ``t`` goes down to
+``-t_up``, which turns the joint away from straight down, a half-blade folded up along the
+midrib (a V-fold, as a wilting leaf often shows), which eq. (1) alone cannot bend. Above
+``z = -UP_SHIFT / 2`` the second term is below 3 % of the first, so a start of ``t`` in [0.05, 1]
+means what it did.
 """
 
 from __future__ import annotations
@@ -21,7 +26,28 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-__all__ = ["TemplateArrays", "Layout", "N_POSE", "OFFSET_PX", "bucket_sizes"]
+__all__ = ["TemplateArrays", "Layout", "N_POSE", "OFFSET_PX", "UP_SHIFT", "bucket_sizes", "t_of_z", "dt_dz"]
+
+#: Where the upward turn of a joint with ``t_up > 0`` sets in, in ``z`` (see the module docstring).
+UP_SHIFT = 7.0
+
+
+def t_of_z(z, t_up, xp=None):
+    """Per-joint ``t`` of ``z``: ``sigmoid(z) - t_up * sigmoid(-z - UP_SHIFT)`` (``xp``: the
+    array module, ``jax.numpy`` by default; NumPy for the result's arithmetic)."""
+    if xp is None:
+        import jax
+
+        return jax.nn.sigmoid(z) - t_up * jax.nn.sigmoid(-z - UP_SHIFT)
+    sig = lambda x: 1.0 / (1.0 + xp.exp(-x))  # noqa: E731
+    return sig(z) - t_up * sig(-z - UP_SHIFT)
+
+
+def dt_dz(z, t_up) -> np.ndarray:
+    """``d t / d z`` of :func:`t_of_z` (NumPy)."""
+    a = 1.0 / (1.0 + np.exp(-z))
+    b = 1.0 / (1.0 + np.exp(z + UP_SHIFT))
+    return a * (1.0 - a) + t_up * b * (1.0 - b)
 
 N_POSE = 4  # azimuth, inclination, roll (rad), log scale
 OFFSET_PX = 10.0  # px per unit of the base-offset parameters
@@ -109,6 +135,8 @@ class TemplateArrays(eqx.Module):
         Second differences along each vein (rows of placeholders are zero).
     joint_valid : (J,) bool
         Real joints other than the root.
+    t_up : (J,) float
+        How far below 0 each joint's ``t`` may go (0: eq. (1)'s range; see the module docstring).
     restart_from : (J,) int
         For stage 4: the joint whose ``z`` each joint takes (the branching joint for side-vein
         joints, itself otherwise).
@@ -133,6 +161,7 @@ class TemplateArrays(eqx.Module):
     coef_valid: Bool[Array, " C"]
     d2: Float[Array, "R J"]
     joint_valid: Bool[Array, " J"]
+    t_up: Float[Array, " J"]
     restart_from: Int[Array, " J"]
     vertex_faces: Int[Array, "V m"]
     length: Float[Array, ""]
@@ -151,12 +180,15 @@ class Layout:
     offset_dim : int
         Base-offset parameters per view: 2 (a pixel shift, photos) or 3 (a translation,
         point clouds).
+    fold_up : float
+        ``t_up`` of every side-vein joint (the midvein's is 0): how far a half-blade may fold up
+        (see the module docstring). 0, eq. (1) alone, for photos.
     pad : bool
         Pad to the size bucket (the default); ``False`` keeps the template's own sizes (one
         compiled solver for this template alone).
     """
 
-    def __init__(self, model, n_views: int, *, pad: bool = True, offset_dim: int = 2):
+    def __init__(self, model, n_views: int, *, pad: bool = True, offset_dim: int = 2, fold_up: float = 0.0):
         skel = model.skeleton
         n = skel.n_joints
         rest = np.asarray(skel.rest, dtype=float)
@@ -258,12 +290,16 @@ class Layout:
         restart = np.arange(J)
         for v in veins[1:]:
             restart[v[1:]] = v[0]
+        t_up = np.zeros(J)
+        for v in veins[1:]:
+            t_up[v[1:]] = float(fold_up)
+        self.fold_up = float(fold_up)
         self.arrays = TemplateArrays(
             rest=jnp.asarray(rest_p), parent=jnp.asarray(parent_p), vertices=jnp.asarray(verts_p),
             bind_joints=jnp.asarray(bj), bind_weights=jnp.asarray(bw), faces=jnp.asarray(faces_p),
             face_valid=jnp.asarray(fvalid), inside_idx=jnp.asarray(in_idx), inside_faces=jnp.asarray(in_faces),
             inside_w=jnp.asarray(w), basis=jnp.asarray(basis), coef_valid=jnp.asarray(cvalid), d2=jnp.asarray(d2),
-            joint_valid=jnp.asarray(jvalid), restart_from=jnp.asarray(restart), vertex_faces=jnp.asarray(vf),
+            joint_valid=jnp.asarray(jvalid), t_up=jnp.asarray(t_up), restart_from=jnp.asarray(restart), vertex_faces=jnp.asarray(vf),
             length=jnp.asarray(float(model.length_cm)),
         )
         self.n_params = N_POSE + self.offset_dim * n_views + C + J

@@ -41,9 +41,14 @@ def side_fits():
     return out
 
 
-def test_fitted_t_stays_in_the_unit_interval_and_traits_are_finite(side_fits):
+def test_fitted_t_stays_in_its_range_and_traits_are_finite(side_fits):
+    from wiltfit.fit._fit import SIDE_FOLD_UP
+
     for case, fit in side_fits:
-        assert np.all((fit.t >= 0) & (fit.t <= 1))
+        mid = case.model.skeleton.vein_joints(0)
+        # eq. (1)'s [0, 1] on the midvein; in a side view a side vein may fold up, by less than SIDE_FOLD_UP
+        assert np.all((fit.t[mid] >= 0) & (fit.t[mid] <= 1))
+        assert np.all((fit.t > -SIDE_FOLD_UP) & (fit.t <= 1))
         d = fit.traits.as_dict()
         assert all(np.isfinite(v) for k, v in d.items() if k != "vein_droop_deg")
         assert fit.mesh.faces.shape == case.model.mesh.faces.shape

@@ -59,6 +59,7 @@ def test_a_real_flat_leaf_seen_from_above_comes_back_flat(flat_fits):
     for tpl, fit in flat_fits:
         assert abs(fit.traits.droop_angle_deg) <= 1.0  # the targets
         assert abs(fit.traits.tip_drop_cm) <= 0.01 * tpl.length_cm
+        assert np.all(fit.t >= 0)  # from above alone, eq. (1)'s range: no side vein folded up
 
 
 def test_a_leaf_seen_from_above_keeps_a_wilt_its_outline_shows():

@@ -161,7 +161,7 @@ def held_out():
     for seed in (3100, 3101, 3102, 3103):
         case, tpl, pts, labels = make_cloud(seed)
         fit = wiltfit.fit_points(pts, tpl)
-        rows.append(dict(errors(case, tpl, pts, labels, fit), converged=fit.converged, fit=fit))
+        rows.append(dict(errors(case, tpl, pts, labels, fit), converged=fit.converged, fit=fit, tpl=tpl))
     return rows
 
 
@@ -172,6 +172,12 @@ def test_independent_clouds_give_finite_traits_near_the_truth(held_out):
         assert np.all(np.isfinite(fit.vertices))
         # the leaf and its mesh: most of the leaf's points lie near the fitted surface
         assert r["rms_over_noise"] < 10.0
+        # t: eq. (1)'s range on the midvein; a side vein may fold up, by less than FOLD_UP
+        from wiltfit.fit._points import FOLD_UP
+
+        lay = wiltfit.fit._fit.layout_of(r["tpl"], 1, 3)
+        assert np.all(fit.t[lay.veins[0][1:]] >= 0.0) and np.all(fit.t[1:] <= 1.0)
+        assert np.all(fit.t[1:] > -FOLD_UP)
     d = np.abs([r["droop_err_deg"] for r in held_out])
     assert np.median(d) <= 10.0, d
 
@@ -211,3 +217,34 @@ def test_a_cloud_that_does_not_show_its_base_is_not_fitted_the_wrong_way_round_u
         # a given base decides the ends
         hinted = wiltfit.fit_points(pts, tpl, base=np.zeros(3))
         assert "ambiguous" not in hinted.message
+
+
+def test_t_of_z_is_eq1s_range_without_t_up_and_its_derivative_is_exact():
+    from wiltfit.fit._template import dt_dz, t_of_z
+
+    z = np.linspace(-20.0, 8.0, 281)
+    np.testing.assert_allclose(np.asarray(t_of_z(jnp.asarray(z), 0.0)), 1 / (1 + np.exp(-z)), rtol=1e-12)
+    t = t_of_z(z, 0.5, xp=np)
+    assert np.all(np.diff(t) > 0) and t.min() > -0.5 and t.max() < 1.0
+    assert t.min() < -0.49  # a side vein may turn up, nearly by t_up
+    hi = z >= -2.0  # from t = 0.12 up, t is eq. (1)'s to within 3 %
+    s = 1 / (1 + np.exp(-z[hi]))
+    assert np.all(np.abs(t[hi] - s) <= 0.03 * s)
+    h = 1e-6
+    fd = (t_of_z(z + h, 0.5, xp=np) - t_of_z(z - h, 0.5, xp=np)) / (2 * h)
+    np.testing.assert_allclose(dt_dz(z, 0.5), fd, rtol=1e-6, atol=1e-10)
+
+
+def test_only_a_clouds_side_veins_may_fold_up():
+    from wiltfit.fit._fit import layout_of
+    from wiltfit.fit._points import FOLD_UP
+
+    tpl = wiltfit.LeafModel.from_preset("cucumber", length_cm=8.0)
+    photo = np.asarray(layout_of(tpl, 1).arrays.t_up)
+    assert np.all(photo == 0.0)  # a photo's fit is eq. (1)'s: t in [0, 1]
+    lay = layout_of(tpl, 1, 3, fold_up=FOLD_UP)
+    cloud = np.asarray(lay.arrays.t_up)
+    mid = lay.veins[0]
+    side = np.concatenate([v[1:] for v in lay.veins[1:]])
+    assert np.all(cloud[mid] == 0.0) and np.all(cloud[side] == FOLD_UP)
+

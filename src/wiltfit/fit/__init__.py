@@ -2,7 +2,10 @@
 
 The unknowns are the leaf's pose in the photo (azimuth, inclination, roll, a scale, and per view
 the pixel of the leaf base) and the per-joint wilting parameter ``t = sigmoid(z)``, in [0, 1] by
-construction, ``z`` a low-dimensional profile along each vein plus a per-joint correction.
+construction, ``z`` a low-dimensional profile along each vein plus a per-joint correction. In a
+fit with a side view, and in a point cloud's, a side vein's ``t`` may also go below 0, down to
+-0.5: the half-blade folded up along the midrib, which eq. (1) alone (a turn toward straight
+down) cannot bend (see :mod:`._template`).
 
 - :mod:`._template`: a template as padded arrays (one compiled solver per size bucket) and the
   parameter vector's layout;

@@ -40,6 +40,10 @@ __all__ = ["View", "fit_views", "fit_photo", "photo_view", "fit_series", "fit_ba
 
 #: Candidate starts carried through every stage (the batch size of the one compiled solve).
 N_TRACKS = 4
+#: ``Layout``'s ``fold_up`` in a fit with a side view: how far below 0 a side vein's ``t`` may go,
+#: a half-blade folded up along the midrib (see :mod:`wiltfit.fit._template`). A top view alone
+#: keeps eq. (1)'s range.
+SIDE_FOLD_UP = 0.5
 #: Solver steps of stage 1 (coarse: pose and profiles; the later stages refine).
 STAGE1_STEPS = 30
 #: Candidates scored per call in stage 0 (a fixed size: one compiled scoring program).
@@ -133,7 +137,12 @@ def _robust_px(views, template, robust_px: float | None = None) -> list[float]:
 def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     views, template = case.views, case.template
     sol = get_solver(solver, max_steps)
-    lay = layout_of(template, len(views))
+    # from above alone, raised and lowered leaves look alike: the inclination is held near 0
+    top_only = all(v.view == "top" for v in views)
+    incline = TOP_INCLINE if top_only else 0.0
+    # a side view's side veins may fold up (a V-fold shows as a thicker edge-on silhouette);
+    # from above alone a fold only narrows the leaf, as a wilt down does: eq. (1)'s range
+    lay = layout_of(template, len(views), fold_up=0.0 if top_only else SIDE_FOLD_UP)
     targets = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf) for v in views]
     robust = _robust_px(views, template, case.robust_px)
     known = [v.base_known for v in views]
@@ -143,9 +152,6 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
             raise WiltfitError("warm_start must be a FitResult of the same template and number of views")
         y_ref = np.asarray(case.warm.params, dtype=float)
 
-    # from above alone, raised and lowered leaves look alike: the inclination is held near 0
-    top_only = all(v.view == "top" for v in views)
-    incline = TOP_INCLINE if top_only else 0.0
 
     def args_for(stage):
         stage = stage.replace(incline=incline)

@@ -71,10 +71,9 @@ SCORE_POINTS = 256
 FIT_POINTS = 1024
 #: Inclinations tried about each profile's (deg).
 INCLINE_STEPS = (-15.0, 0.0, 15.0)
-#: How far below 0 a side vein's ``t`` may go (``Layout``'s ``fold_up``): a half-blade folded
-#: up along the midrib by up to about 18 degrees per joint, a V-fold, which a cloud shows and
-#: eq. (1) (which only turns toward straight down) cannot bend. A photo's fit keeps eq. (1)'s
-#: range: one silhouette does not tell a fold up from one down.
+#: How far below 0 a side vein's ``t`` may go in the later stages (``Layout``'s ``fold_up``): a
+#: half-blade folded up along the midrib by up to about 18 degrees per joint, a V-fold, which a
+#: cloud shows and eq. (1) (which only turns toward straight down) cannot bend.
 FOLD_UP = 0.5
 
 
@@ -245,6 +244,10 @@ def fit_points(
         )
     sol = get_solver(solver, max_steps, rtol=CLOUD_TOL, atol=CLOUD_TOL)
     sol1 = get_solver(solver, min(max_steps, STAGE1_STEPS), rtol=CLOUD_TOL, atol=CLOUD_TOL)
+    # the pose, the ends and the wilt's start are chosen with eq. (1)'s range (lay0); the later
+    # stages may fold the side veins up (lay): a freer leaf chosen among the tracks turned
+    # lobed and cordate leaves over or end for end
+    lay0 = layout_of(template, 1, offset_dim=3)
     lay = layout_of(template, 1, offset_dim=3, fold_up=FOLD_UP)
     good = _inliers(xyz)
     core = xyz[good]
@@ -257,20 +260,20 @@ def fit_points(
     target = PointTarget.from_points(xyz, anchor=anchor, weights=weights, n_points=n_points)
     coarse = PointTarget.from_points(xyz, anchor=anchor, weights=weights, n_points=SCORE_POINTS)
 
-    def args_for(stage_name, tg=target):
+    def args_for(stage_name, tg=target, layout=lay):
         stage, robust_cm = CLOUD_STAGES[stage_name]
-        return make_args(lay.arrays, [tg], stage, y_ref=y_ref, base_known=known, robust_px=[robust_cm / POINT_UNIT_CM])
+        return make_args(layout.arrays, [tg], stage, y_ref=y_ref, base_known=known, robust_px=[robust_cm / POINT_UNIT_CM])
 
     # stage 0: every start scored in one call; the best of each end and mirror image go on
-    Y, keys = _starts(core, bases, lay, template, anchor)
-    losses = score_starts(sol, Y, args_for("profile", coarse))
+    Y, keys = _starts(core, bases, lay0, template, anchor)
+    losses = score_starts(sol, Y, args_for("profile", coarse, lay0))
     keys = [(k[0], k[1], 0, 0, 0) for k in keys]  # diverse in end and mirror image only
     Y0 = Y[pick_diverse(losses, keys, N_TRACKS)]
     steps = 0
-    a1 = args_for("profile", coarse)  # stage 1 is coarse too: the later stages refine
+    a1 = args_for("profile", coarse, lay0)  # stage 1 is coarse too: the later stages refine
     Ys, codes, n, loss, _ = solve_stage(sol1, Y0, a1)
     steps += int(n.sum())
-    best, undecided = _pick_end(sol, lay, template, Ys, loss, args_for("joints"))
+    best, undecided = _pick_end(sol, lay0, template, Ys, loss, args_for("joints", layout=lay0))
     if base is not None:
         undecided = ""  # a given base decides
     y = Ys[best : best + 1]

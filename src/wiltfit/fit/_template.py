@@ -14,9 +14,9 @@ a quadratic in the arc position along the midvein, one shared quadratic for ever
 plus an offset per vein. With ``t_up = 0`` (every joint of a photo's fit) ``t`` is eq. (1)'s, in
 [0, 1] by construction. A point cloud's side-vein joints have ``t_up > 0``: ``t`` goes down to
 ``-t_up``, which turns the joint away from straight down, a half-blade folded up along the
-midrib (a V-fold, as a wilting leaf often shows), which eq. (1) alone cannot bend. Above
-``z = -UP_SHIFT / 2`` the second term is below 3 % of the first, so a start of ``t`` in [0.05, 1]
-means what it did.
+midrib (a V-fold, as a wilting leaf often shows), which eq. (1) alone cannot bend. From
+``z = -2`` (``t`` = 0.12) up the second term is below 3 % of the first, so a start's ``t`` means
+what it did; a side vein started at ``sigmoid(z) = 0.05`` starts at ``t`` = 0.04.
 """
 
 from __future__ import annotations

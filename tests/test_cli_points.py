@@ -117,7 +117,7 @@ def test_fit_json_describes_the_cloud_fit(fitted, leaf):
     assert res["converged"] is (fitted.rc == 0) and isinstance(res["message"], str)
     assert (res["message"] == "") == res["converged"]
     assert set(TRAIT_KEYS) <= set(res["traits"]) and all(math.isfinite(res["traits"][k]) for k in TRAIT_KEYS)
-    assert len(res["t"]) >= 2 and all(0.0 <= x <= 1.0 for x in res["t"])
+    assert len(res["t"]) >= 2 and all(-0.5 < x <= 1.0 for x in res["t"])  # a side vein's t may fold up
     base = res["pose"]["base_xyz"]
     assert len(base) == 3 and all(math.isfinite(x) for x in base)
     assert {"azimuth_deg", "inclination_deg", "roll_deg", "scale"} <= set(res["pose"])

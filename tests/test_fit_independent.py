@@ -147,14 +147,13 @@ def test_independent_side_photos_give_finite_traits_near_the_truth(photo_fits):
     assert np.median(droop) <= 3.0
 
 
-@pytest.mark.xfail(reason="not yet met: 5 of 8 converge (x64); the three that do not are lobed leaves, "
-                   "two of them with outlines beyond tolerance (15.2 px of 3.9, 15.9 px of 14.8)", strict=False)
 def test_most_independent_side_photos_converge(photo_fits):
     droop, drop, conv = _side_errors(photo_fits)
     assert conv.mean() >= 0.75
 
 
-@pytest.mark.xfail(reason="not yet met: droop errors 2.44, 0.88, 1.25, 0.71, 0.26, 0.72, 2.05, 0.42 deg and tip "
-                   "drop errors 0.4-2.4 % of L (median 1.65 %) meet them, but 5 of 8 converge", strict=False)
+@pytest.mark.xfail(reason="not yet met: droop errors 15.35, 3.27, 1.16, 0.53, 0.24, 0.77, 0.16, 0.48 deg, tip drop "
+                   "errors 0.5-24 % of L (median 2.1 %), 7 of 8 converge, and seed 1300 (15.35 deg) says it converged",
+                   strict=False)
 def test_independent_side_photos_meet_the_targets(photo_fits):
     _assert_side_targets(photo_fits)

@@ -143,7 +143,6 @@ def test_a_flat_leaf_cloud_comes_back_flat(flat_fits):
         np.testing.assert_allclose(fit.pose["base_xyz"], [12.0, -7.0, 30.0], atol=0.05 * L)
 
 
-@pytest.mark.xfail(reason="not yet met on seed 3200: tip drop 0.081 cm, 1.003 % of the length (target 1 %)", strict=False)
 def test_a_flat_leaf_cloud_has_no_tip_drop(flat_fits):
     for case, fit in flat_fits:
         assert abs(fit.traits.tip_drop_cm) <= 0.01 * case.truth["length_cm"]
@@ -182,9 +181,10 @@ def test_independent_clouds_give_finite_traits_near_the_truth(held_out):
     assert np.median(d) <= 10.0, d
 
 
-@pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 5000-5029 "
-                   "measured droop |error| median 0.8 deg, p90 4.0 deg, max 12.3 deg; tip drop median 1.2 % of "
-                   "the length; vein droop median 3.7 deg; RMS 1.9x the noise (median), 15x (max)",
+@pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 5200-5229 "
+                   "(held out) measured droop |error| median 1.3 deg, p90 6.4 deg, max 51 deg; tip drop median 1.9 % "
+                   "of the length; vein droop median 4.4 deg; RMS 2.1x the noise (median), 8.7x (max); on 5000-5029 "
+                   "droop median 0.66 deg, max 10.3 deg, vein median 2.6 deg, RMS 2.0x (median)",
                    strict=False)
 def test_independent_clouds_meet_the_targets(held_out):
     d = np.abs([r["droop_err_deg"] for r in held_out])

@@ -251,12 +251,18 @@ STEP_CAP = 256
 _SOLVE_PROGRAMS: dict = {}
 
 
+def _budgets(solver) -> bool:
+    """Whether ``solver``'s steps can be budgeted at run time (a least-squares solver; a
+    minimiser such as BFGS runs under optimistix's static ``max_steps``)."""
+    return isinstance(solver, optx.AbstractLeastSquaresSolver)
+
+
 def _solve_program(solver, name, rtol, atol, cap: int):
     """The compiled, batched solve of one solver setting, shared by every step budget."""
     key = (name if name is not None else id(solver), float(rtol), float(atol), int(cap))
     if key in _SOLVE_PROGRAMS:
         return _SOLVE_PROGRAMS[key]
-    budgeted = isinstance(solver, optx.AbstractLeastSquaresSolver)
+    budgeted = _budgets(solver)
     if budgeted:
         solver = _Budgeted(solver, solver.rtol, solver.atol, solver.norm)
 
@@ -286,8 +292,8 @@ def _solve_program(solver, name, rtol, atol, cap: int):
     prog = jax.jit(jax.vmap(solve, in_axes=(0, None, None)))
     if name is not None:  # a named setting: kept on disk for later processes
         prog = Persistent(prog, f"solve-{name}-cap{cap}-{rtol}-{atol}")
-    _SOLVE_PROGRAMS[key] = (prog, budgeted)
-    return prog, budgeted
+    _SOLVE_PROGRAMS[key] = prog
+    return prog
 
 
 class Solver:
@@ -321,9 +327,8 @@ class Solver:
             solver = _SOLVERS[solver](rtol, atol)
         self.max_steps = int(max_steps)
         self.rtol, self.atol = float(rtol), float(atol)
-        budgeted = isinstance(solver, optx.AbstractLeastSquaresSolver)
-        cap = max(self.max_steps, STEP_CAP) if budgeted else self.max_steps
-        self._solve, _ = _solve_program(solver, name, rtol, atol, cap)
+        cap = max(self.max_steps, STEP_CAP) if _budgets(solver) else self.max_steps
+        self._solve = _solve_program(solver, name, rtol, atol, cap)
         self._budget = jnp.asarray(self.max_steps, dtype=jnp.int32)
         self.loss = _LOSS
         self.residual = _RESIDUAL

@@ -293,7 +293,6 @@ class Layout:
         t_up = np.zeros(J)
         for v in veins[1:]:
             t_up[v[1:]] = float(fold_up)
-        self.fold_up = float(fold_up)
         self.arrays = TemplateArrays(
             rest=jnp.asarray(rest_p), parent=jnp.asarray(parent_p), vertices=jnp.asarray(verts_p),
             bind_joints=jnp.asarray(bj), bind_weights=jnp.asarray(bw), faces=jnp.asarray(faces_p),

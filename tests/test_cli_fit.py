@@ -364,6 +364,56 @@ def test_the_command_line_fills_its_persistent_compilation_cache(tmp_path):
     assert cache.is_dir() and any(cache.iterdir())
 
 
+def test_a_scans_template_is_built_once_per_setting_with_the_cache_on(tmp_path, monkeypatch):
+    """``wiltfit fit`` and ``wiltfit batch`` take a scan's template from the cache folder when
+    the same pixels, scale, base and tip were built before; anything else is built (a damaged
+    entry too), and without the cache every call builds."""
+    import jax
+
+    from wiltfit import _cache, synth
+    from wiltfit.model import LeafModel
+
+    built = []
+    real = LeafModel.from_scan.__func__
+
+    def counted(cls, *a, **k):
+        built.append(1)
+        return real(cls, *a, **k)
+
+    monkeypatch.setattr(LeafModel, "from_scan", classmethod(counted))
+    case = synth.make_case(0, view="side", image_size=(240, 180))
+    scan, px = case.scan, case.scan_px_per_cm
+
+    def same(a, b):
+        return (np.array_equal(a.mesh.vertices, b.mesh.vertices) and np.array_equal(a.mesh.faces, b.mesh.faces)
+                and np.array_equal(a.rest, b.rest) and np.array_equal(a.mesh.visual.uv, b.mesh.visual.uv))
+
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    try:
+        first = _cache.cached_template(scan=scan, px_per_cm=px)
+        again = _cache.cached_template(scan=scan, px_per_cm=px)
+        assert len(built) == 1 and same(first, again) and again is not first
+        assert again.length_cm == pytest.approx(first.length_cm)
+        larger = _cache.cached_template(scan=scan, px_per_cm=0.5 * px)  # another scale
+        assert len(built) == 2 and larger.length_cm == pytest.approx(2 * first.length_cm)
+        other = scan.copy()
+        other[0, 0] ^= 1  # one pixel's difference
+        _cache.cached_template(scan=other, px_per_cm=px)
+        _cache.cached_template(scan=scan, px_per_cm=px, base=tuple(case.scan_base_px), tip=tuple(case.scan_tip_px))
+        assert len(built) == 4
+        for f in (tmp_path / "wiltfit-templates").glob("*.pkl"):
+            f.write_bytes(b"not a template")
+        rebuilt = _cache.cached_template(scan=scan, px_per_cm=px)
+        assert len(built) == 5 and same(first, rebuilt)
+        jax.config.update("jax_compilation_cache_dir", None)
+        _cache.cached_template(scan=scan, px_per_cm=px)
+        _cache.cached_template(scan=scan, px_per_cm=px)
+        assert len(built) == 7
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
 def test_overlay_figure_is_written_atomically(case_dir, tmp_path):
     import cv2
     import trimesh

@@ -62,3 +62,20 @@ def test_without_a_cache_folder_it_is_the_plain_program(tmp_path):
         np.testing.assert_array_equal(out["y"], [1.0, 2.0])
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_prepare_loads_once_while_a_call_waits_for_it(cache_dir):
+    import threading
+
+    f, traces = _counted()
+    x, d = jnp.arange(5.0), {"a": jnp.asarray(4.0)}
+    p = Persistent(f, "test-prepare")
+    th = threading.Thread(target=p.prepare, args=(x, d))
+    th.start()
+    out = p(x, d)  # while the thread exports and compiles: waits for it, loads nothing itself
+    th.join()
+    assert len(traces) == 1, "the program was traced (exported) twice"
+    assert len(list((cache_dir / "wiltfit-export").glob("*.bin"))) == 1
+    np.testing.assert_array_equal(out["y"], np.arange(5.0) * 4 + 1)
+    p.prepare(x, d)  # prepared already: nothing more
+    assert len(traces) == 1

@@ -183,6 +183,22 @@ def test_a_batch_fits_each_leaf_as_one_leaf_at_a_time(side_fits):
         assert b.traits.tip_drop_cm == pytest.approx(single.traits.tip_drop_cm, abs=0.03 * case.model.length_cm)
 
 
+def test_prefetch_loads_the_programs_the_fit_then_runs(side_fits):
+    """``prefetch`` (what ``wiltfit fit`` runs in a thread while the photo is segmented) stands
+    in a silhouette for the photo's: its programs must be the very ones the fit calls, or the
+    fit loads its own and the prefetch was for nothing."""
+    from wiltfit.fit import prefetch
+    from wiltfit.fit._objective import _LOSS
+
+    sol = get_solver("levenberg-marquardt", 60)
+    for view, case in (("side", side_fits[0][0]), ("top", synth.make_case(0, view="top", image_size=(320, 320)))):
+        prefetch(case.model, view=view)
+        kinds = {name: set(p._loaded) for name, p in (("solve", sol._solve), ("loss", _LOSS))}
+        fit_photo(case.mask, template=case.model, px_per_cm=case.px_per_cm, view=view, max_steps=60)
+        for name, p in (("solve", sol._solve), ("loss", _LOSS)):
+            assert set(p._loaded) == kinds[name], f"the {view} fit loaded a {name} program the prefetch did not"
+
+
 def test_padding_to_the_size_bucket_does_not_change_the_residual(side_fits):
     """One compiled solver serves every template of a bucket: the padded template's residual
     (placeholder joints, vertices, faces, points) equals the unpadded one's."""

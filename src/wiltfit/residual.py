@@ -139,11 +139,11 @@ class ViewTarget(eqx.Module):
         samples = np.concatenate([bsamp, isamp])
         weights = np.concatenate([np.full(n_boundary, 1.0 / n_boundary), np.full(n_interior, 1.0 / n_interior)])
         return cls(
-            jnp.asarray(patch),
-            jnp.asarray(origin),
-            jnp.asarray(cell),
-            jnp.asarray(samples),
-            jnp.asarray(weights),
+            jax.device_put(patch),
+            jax.device_put(origin),
+            jax.device_put(cell),
+            jax.device_put(samples),
+            jax.device_put(weights),
             camera,
             shape=(int(H), int(W)),
         )

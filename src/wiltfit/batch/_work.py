@@ -157,17 +157,17 @@ def _template(spec: TemplateSpec):
     if tpl is not None:
         _TEMPLATES.move_to_end(spec)
         return tpl
+    from .._cache import cached_template
     from ..images import load_image
-    from ..model import LeafModel
 
     if spec.kind == "scan":
         scan = load_image(spec.source)
         for nm, q in (("template_base", spec.base), ("template_tip", spec.tip)):
             if q is not None and not (0 <= q[0] < scan.shape[1] and 0 <= q[1] < scan.shape[0]):
                 raise WiltfitError(f"{nm} {q[0]:g},{q[1]:g} lies outside the scan ({scan.shape[1]}x{scan.shape[0]} px)")
-        tpl = LeafModel.from_scan(scan, px_per_cm=spec.scale, base=spec.base, tip=spec.tip)
+        tpl = cached_template(scan=scan, px_per_cm=spec.scale, base=spec.base, tip=spec.tip)
     else:
-        tpl = LeafModel.from_preset(spec.source, length_cm=spec.scale)
+        tpl = cached_template(preset=spec.source, length_cm=spec.scale)
     _TEMPLATES[spec] = tpl
     while len(_TEMPLATES) > _TEMPLATE_CACHE:
         _TEMPLATES.popitem(last=False)

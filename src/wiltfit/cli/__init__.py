@@ -66,5 +66,26 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+#: Commands that start no processes of their own: once they have returned, every output is
+#: written and closed, and the program leaves without the second or so that tearing down JAX
+#: and XLA at exit takes.
+_QUICK_EXIT = {"fit", "demo"}
+
+
+def run() -> None:  # pragma: no cover -- the ``wiltfit`` program; tests call main()
+    """``wiltfit`` as a program: :func:`main`, then exit with its status."""
+    import os
+
+    argv = sys.argv[1:]
+    rc = main(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command in _QUICK_EXIT:
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()

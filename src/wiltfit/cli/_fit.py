@@ -187,16 +187,36 @@ def _start_jax(args) -> None:
         enable_cache()
 
 
+def _prefetch(template, view: str, solver) -> None:
+    """Load the fit's compiled programs in a thread while the photo is segmented (about a
+    second saved on a warm cache; the fit waits for the thread where it needs them), then
+    import what the overlay is drawn with while the fit runs."""
+    import threading
+
+    from ..fit import prefetch
+
+    def run():
+        try:
+            prefetch(template, view=view, solver=solver)
+            import matplotlib.backends.backend_agg  # noqa: F401
+            import matplotlib.figure  # noqa: F401
+            import mpl_toolkits.mplot3d  # noqa: F401
+        except Exception:  # noqa: BLE001 -- only a speed-up: the fit loads what it needs itself
+            log.debug("prefetch failed", exc_info=True)
+
+    threading.Thread(target=run, name="wiltfit-prefetch", daemon=True).start()
+
+
 def _build_template(args, targs, scan):
     """``(template, template_desc)``: the LeafModel and fit.json's description of it."""
-    from ..model import LeafModel
+    from .._cache import cached_template
 
     if args.template is not None:
         tpx, tbase, ttip = targs["scan"]
-        template = LeafModel.from_scan(scan, px_per_cm=tpx, base=tbase, tip=ttip)
+        template = cached_template(scan=scan, px_per_cm=tpx, base=tbase, tip=ttip)
         return template, {"scan": str(args.template), "px_per_cm": tpx}
     length = targs["length"]
-    return LeafModel.from_preset(args.leaf, length_cm=length), {"preset": args.leaf, "length_cm": length}
+    return cached_template(preset=args.leaf, length_cm=length), {"preset": args.leaf, "length_cm": length}
 
 
 #: Options of a photo only, and of a point cloud only (the attribute and the flag).
@@ -269,6 +289,7 @@ def run(args: argparse.Namespace) -> int:
     from ..fit import fit_photo
 
     template, template_desc = _build_template(args, targs, scan)
+    _prefetch(template, args.view, args.solver)
 
     if names is not None:
         return _run_batch(args, paths, names, photos, template, template_desc, px, base)

@@ -24,10 +24,11 @@ from ._fit import fit_series as fit_series
 from ._fit import fit_views as fit_views
 from ._fit import guess_base as guess_base
 from ._fit import photo_view as photo_view
+from ._fit import prefetch as prefetch
 from ._points import fit_points as fit_points
 from ._result import FitResult as FitResult
 from ._result import fit_quality as fit_quality
 from ._result import iou as iou
 from ._result import render_mask as render_mask
 
-__all__ = ["FitResult", "View", "fit_views", "fit_photo", "fit_points", "fit_series", "fit_batch", "guess_base", "photo_view", "render_mask", "iou", "fit_quality"]
+__all__ = ["FitResult", "View", "fit_views", "fit_photo", "fit_points", "fit_series", "fit_batch", "guess_base", "photo_view", "prefetch", "render_mask", "iou", "fit_quality"]

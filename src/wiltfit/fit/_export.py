@@ -15,36 +15,19 @@ unwritable folder, a damaged file) falls back to the plain compiled function.
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import logging
 import os
+import threading
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
+
+from .._cache import code_version
 
 log = logging.getLogger("wiltfit")
 
 __all__ = ["Persistent"]
-
-
-@functools.lru_cache(maxsize=1)
-def _code_version() -> str:
-    """Versions of JAX and the libraries the programs use, and a hash of wiltfit's source."""
-    import equinox
-    import jaxlib
-    import lineax
-    import optimistix
-
-    h = hashlib.sha256()
-    for mod in (jax, jaxlib, equinox, lineax, optimistix):
-        h.update(f"{mod.__name__}={getattr(mod, '__version__', '?')};".encode())
-    root = Path(__file__).resolve().parent.parent
-    for p in sorted(root.rglob("*.py")):
-        h.update(p.relative_to(root).as_posix().encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 class Persistent:
@@ -55,21 +38,41 @@ class Persistent:
         self.fn = fn
         self.name = name
         self._loaded: dict = {}
+        # one load (and compile) per kind of call, also when prepare() runs in another thread
+        self._lock = threading.Lock()
 
     def __call__(self, *args):
-        folder = jax.config.jax_compilation_cache_dir
-        if not folder:
-            return self.fn(*args)
-        leaves, treedef = jax.tree_util.tree_flatten(args)
-        leaves = [jnp.asarray(x) for x in leaves]
-        shapes = tuple((x.shape, str(x.dtype)) for x in leaves)
-        call = self._loaded.get((folder, treedef, shapes))
-        if call is None:  # the file's name (a hash) only on a process's first call of a kind
-            sig = repr((self.name, str(treedef), shapes, _code_version()))
-            key = hashlib.sha256(sig.encode()).hexdigest()[:40]
-            call = self._load(Path(folder) / "wiltfit-export" / f"{key}.bin", treedef, leaves)
-            self._loaded[(folder, treedef, shapes)] = call
+        call, leaves = self._program(args, compile=False)
         return call(*leaves)
+
+    def prepare(self, *args) -> None:
+        """Load (or export) and compile the program for calls like ``self(*args)`` without
+        running it, e.g. in a thread while the photo is segmented; a call that comes meanwhile
+        waits for it instead of loading it twice."""
+        self._program(args, compile=True)
+
+    def _program(self, args, *, compile: bool):
+        """``(call, leaves)``: the callable for ``args``' kind and ``args`` as its flat arrays."""
+        folder = jax.config.jax_compilation_cache_dir
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        # device_put, not jnp.asarray: the same arrays, without a small program per shape
+        leaves = [jax.device_put(x) for x in leaves]
+        shapes = tuple((x.shape, str(x.dtype)) for x in leaves)
+        kind = (folder, treedef, shapes)
+        with self._lock:
+            entry = self._loaded.get(kind)
+            if entry is None:
+                if not folder:
+                    call = jax.jit(lambda *xs: self.fn(*jax.tree_util.tree_unflatten(treedef, list(xs))))
+                else:  # the file's name (a hash) only on a process's first call of a kind
+                    sig = repr((self.name, str(treedef), shapes, code_version()))
+                    key = hashlib.sha256(sig.encode()).hexdigest()[:40]
+                    call = self._load(Path(folder) / "wiltfit-export" / f"{key}.bin", treedef, leaves)
+                entry = self._loaded[kind] = [call, False]
+            if compile and not entry[1] and hasattr(entry[0], "lower"):
+                entry[0].lower(*leaves).compile()  # JAX keeps it for the calls to come
+                entry[1] = True
+        return entry[0], leaves
 
     def _load(self, path: Path, treedef, leaves):
         from jax import export

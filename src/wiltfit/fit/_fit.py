@@ -36,7 +36,7 @@ from ._result import FitResult, fit_quality, iou, outline_distance, render_mask
 from ._starts import candidates, centreline, pick_diverse
 from ._template import N_POSE, OFFSET_PX, Layout, dt_dz
 
-__all__ = ["View", "fit_views", "fit_photo", "photo_view", "fit_series", "fit_batch", "guess_base", "N_TRACKS"]
+__all__ = ["View", "fit_views", "fit_photo", "photo_view", "fit_series", "fit_batch", "guess_base", "prefetch", "N_TRACKS"]
 
 #: Candidate starts carried through every stage (the batch size of the one compiled solve).
 N_TRACKS = 4
@@ -163,8 +163,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     anchors = [np.asarray(v.camera.anchor, dtype=float) if isinstance(v.camera, OrthographicCamera) else np.zeros(2) for v in views]
     Y, keys = candidates(views, lay, template, anchors=anchors, starts=case.starts)
     a1 = args_for(STAGES["profile"])
-    coarse = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf, **SCORE_SAMPLES) for v in views]
-    a0 = make_args(lay.arrays, coarse, STAGES["profile"].replace(incline=incline), y_ref=y_ref, base_known=known, robust_px=robust)
+    a0 = _score_args(lay, views, incline, y_ref, known, robust)
     losses = score_starts(sol, Y, a0)
     pick = pick_diverse(losses, keys, N_TRACKS)
     Y0 = [Y[i] for i in pick]
@@ -229,6 +228,37 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
             return other
         res.steps = other.steps
     return res
+
+
+def _score_args(lay, views, incline, y_ref, known, robust):
+    """Stage 0's arguments: the first stage's, on fewer silhouette samples."""
+    coarse = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf, **SCORE_SAMPLES) for v in views]
+    return make_args(lay.arrays, coarse, STAGES["profile"].replace(incline=incline), y_ref=y_ref, base_known=known, robust_px=robust)
+
+
+def prefetch(template, *, view: str = "side", solver: str = "levenberg-marquardt", max_steps: int = 60) -> None:
+    """Load the compiled programs that fitting ``template`` to one ``view`` photo runs, without
+    fitting: from the persistent cache when it is on and holds them, else compiled (and, with
+    the cache on, stored). Loading the solver takes about a second even from the cache, so
+    ``wiltfit fit`` runs this in a thread while the photo is segmented; a fit that starts
+    meanwhile waits for it rather than loading the programs twice.
+
+    The programs depend on the template's size bucket and the view only, so a stand-in
+    silhouette serves. Does nothing for a solver given as an object (not a name)."""
+    if not isinstance(solver, str):
+        return
+    top_only = view == "top"
+    lay = layout_of(template, 1, fold_up=0.0 if top_only else SIDE_FOLD_UP)
+    mask = np.zeros((48, 96), dtype=bool)
+    mask[20:28, 8:88] = True
+    views = [View.orthographic(mask, px_per_cm=4.0, view=view, base=(8.0, 24.0))]
+    incline = TOP_INCLINE if top_only else 0.0
+    y_ref, known, robust = np.zeros(lay.n_params), [True], [1.0]
+    args = make_args(lay.arrays, [ViewTarget.from_mask(mask, views[0].camera)], STAGES["profile"].replace(incline=incline),
+                     y_ref=y_ref, base_known=known, robust_px=robust)
+    sol = get_solver(solver, max_steps)
+    sol.prepare(np.zeros((1, lay.n_params)), args)
+    sol.prepare_loss(np.zeros((SCORE_CHUNK, lay.n_params)), _score_args(lay, views, incline, y_ref, known, robust))
 
 
 def _outline_gap(res: FitResult, views) -> float:

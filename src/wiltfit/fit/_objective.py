@@ -73,7 +73,7 @@ class Stage:
         return replace(self, **kw)
 
     def weights(self) -> "Weights":
-        return Weights(**{k: jnp.asarray(float(getattr(self, k))) for k in Weights.__annotations__})
+        return Weights(**{k: jax.device_put(float(getattr(self, k))) for k in Weights.__annotations__})
 
 
 class Weights(eqx.Module):
@@ -340,6 +340,16 @@ class Solver:
         ``y0 (B, p)``."""
         return self._solve(y0, args, self._budget)
 
+    def prepare(self, y0, args) -> None:
+        """Load or compile :meth:`solve`'s program for arguments like these, without solving."""
+        if isinstance(self._solve, Persistent):
+            self._solve.prepare(y0, args, self._budget)
+
+    def prepare_loss(self, y, args) -> None:
+        """The same for :attr:`loss`."""
+        if isinstance(self.loss, Persistent):
+            self.loss.prepare(y, args)
+
 
 _SOLVER_CACHE: dict = {}
 
@@ -359,7 +369,7 @@ def get_solver(solver="levenberg-marquardt", max_steps: int = 60, *, rtol: float
 
 
 def make_args(tpl, targets, stage: Stage, *, y_ref, base_known, robust_px) -> FitArgs:
-    y_ref = jnp.asarray(np.asarray(y_ref, dtype=float))
+    y_ref = jax.device_put(np.asarray(y_ref, dtype=float))
     dim = targets[0].offset_dim
     return FitArgs(
         tpl=tpl,
@@ -367,6 +377,6 @@ def make_args(tpl, targets, stage: Stage, *, y_ref, base_known, robust_px) -> Fi
         w=stage.weights(),
         colscale=jnp.ones_like(y_ref),
         y_ref=y_ref,
-        base_known=jnp.asarray(np.repeat(np.asarray(base_known, dtype=float), dim)),
-        robust_px=jnp.asarray(np.asarray(robust_px, dtype=float)),
+        base_known=jax.device_put(np.repeat(np.asarray(base_known, dtype=float), dim)),
+        robust_px=jax.device_put(np.asarray(robust_px, dtype=float)),
     )

@@ -22,7 +22,7 @@ what it did; a side vein started at ``sigmoid(z) = 0.05`` starts at ``t`` = 0.04
 from __future__ import annotations
 
 import equinox as eqx
-import jax.numpy as jnp
+import jax
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
@@ -294,12 +294,12 @@ class Layout:
         for v in veins[1:]:
             t_up[v[1:]] = float(fold_up)
         self.arrays = TemplateArrays(
-            rest=jnp.asarray(rest_p), parent=jnp.asarray(parent_p), vertices=jnp.asarray(verts_p),
-            bind_joints=jnp.asarray(bj), bind_weights=jnp.asarray(bw), faces=jnp.asarray(faces_p),
-            face_valid=jnp.asarray(fvalid), inside_idx=jnp.asarray(in_idx), inside_faces=jnp.asarray(in_faces),
-            inside_w=jnp.asarray(w), basis=jnp.asarray(basis), coef_valid=jnp.asarray(cvalid), d2=jnp.asarray(d2),
-            joint_valid=jnp.asarray(jvalid), t_up=jnp.asarray(t_up), restart_from=jnp.asarray(restart), vertex_faces=jnp.asarray(vf),
-            length=jnp.asarray(float(model.length_cm)),
+            rest=jax.device_put(rest_p), parent=jax.device_put(parent_p), vertices=jax.device_put(verts_p),
+            bind_joints=jax.device_put(bj), bind_weights=jax.device_put(bw), faces=jax.device_put(faces_p),
+            face_valid=jax.device_put(fvalid), inside_idx=jax.device_put(in_idx), inside_faces=jax.device_put(in_faces),
+            inside_w=jax.device_put(w), basis=jax.device_put(basis), coef_valid=jax.device_put(cvalid), d2=jax.device_put(d2),
+            joint_valid=jax.device_put(jvalid), t_up=jax.device_put(t_up), restart_from=jax.device_put(restart), vertex_faces=jax.device_put(vf),
+            length=jax.device_put(float(model.length_cm)),
         )
         self.n_params = N_POSE + self.offset_dim * n_views + C + J
         self.symmetric = _mirror_symmetric(verts, rest, float(model.length_cm))

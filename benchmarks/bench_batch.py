@@ -15,13 +15,17 @@ Prints, all measured in this run:
   their seconds (persistent cache off: every compile is a real one);
 - the baseline: the first ``--baseline-rows`` rows fitted with ``jax.clear_caches()`` before
   each, which makes every leaf compile its solver again as a per-template compile would;
-- ``wiltfit fit`` on row 0 in a new process, with an empty cache folder and again with it warm.
+- ``wiltfit fit`` in a new process on the first preset row and the first scan row, with an
+  empty cache folder and then ``--cli-runs`` times with it warm; ``--cli-baseline SRC`` (another
+  checkout's ``src/``) alternates that code's runs with these, for a ratio measured side by side.
+  ``--cli-only`` skips the batch.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -125,6 +129,9 @@ def main(argv=None):
     ap.add_argument("--size", default="240x180", help="photo size WxH, px")
     ap.add_argument("--baseline-rows", type=int, default=2, help="rows of the compile-every-leaf baseline")
     ap.add_argument("--no-cli", action="store_true", help="skip the wiltfit fit subprocess timings")
+    ap.add_argument("--cli-only", action="store_true", help="only the wiltfit fit subprocess timings")
+    ap.add_argument("--cli-runs", type=int, default=3, help="wiltfit fit runs with a warm cache")
+    ap.add_argument("--cli-baseline", metavar="SRC", help="another checkout's src/ to alternate with")
     a = ap.parse_args(argv)
     W, H = (int(x) for x in a.size.split("x"))
 
@@ -137,6 +144,9 @@ def main(argv=None):
     compiles = _Compiles()
     work = Path(tempfile.mkdtemp(prefix="bench_batch_"))
     rows = _cases(work, a.n, (W, H))
+    if a.cli_only:
+        _cli_timings(rows, work, a.cli_runs, a.cli_baseline)
+        return
     manifests = _write_manifests(work, rows)
     buckets = {tuple(sorted(layout_of(_template(r, work), 1).size.items())) for r in rows}
     print(f"{a.n} leaves, {len(buckets)} size buckets, photos {W}x{H} px, in {work}", flush=True)
@@ -172,19 +182,51 @@ def main(argv=None):
 
     # ---- wiltfit fit in a new process, cold and warm cache
     if not a.no_cli:
-        r = next(x for x in rows if "preset" in x)
-        cache = Path(tempfile.mkdtemp(prefix="bench_batch_cache_"))
-        env = dict(os.environ, WILTFIT_CACHE_DIR=str(cache), JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
-        cmd = [sys.executable, "-m", "wiltfit", "-q", "fit", str(work / r["photo"]), "--leaf", r["preset"],
-               "--length-cm", str(r["length_cm"]), "--px-per-cm", str(r["px_per_cm"])]
-        times = {}
-        for label in ("cold", "warm"):
-            out = work / f"cli_{label}"
+        _cli_timings(rows, work, a.cli_runs, a.cli_baseline)
+
+
+def _cli_timings(rows, work: Path, runs: int, baseline: str | None) -> None:
+    """``wiltfit fit`` from a new process on a preset row and on a scan row: once with an empty
+    cache folder, then ``runs`` times with it warm; with ``baseline`` (another checkout's
+    ``src``), that code's runs alternate with these, each with its own cache folder."""
+    codes = {"this code": None}
+    if baseline:
+        codes["baseline"] = str(Path(baseline).resolve())
+    for r in [next((x for x in rows if kind in x), None) for kind in ("preset", "template")]:
+        if r is None:
+            continue
+        what = f"preset {r['preset']}" if "preset" in r else "its scan"
+        tpl = (["--leaf", r["preset"], "--length-cm", str(r["length_cm"])] if "preset" in r
+               else ["--template", str(work / r["template"]), "--template-px-per-cm", str(r["template_px_per_cm"])])
+        cmd = [sys.executable, "-m", "wiltfit", "-q", "fit", str(work / r["photo"]), *tpl, "--px-per-cm", str(r["px_per_cm"])]
+        envs = {}
+        for label, src in codes.items():
+            env = dict(os.environ, JAX_PLATFORMS="cpu", MPLBACKEND="Agg",
+                       WILTFIT_CACHE_DIR=tempfile.mkdtemp(prefix="bench_batch_cache_"))
+            if src:
+                env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
+            envs[label] = env
+        times = {label: [] for label in codes}
+
+        def once(label, out):
+            shutil.rmtree(out, ignore_errors=True)
             t0 = time.perf_counter()
-            p = subprocess.run(cmd + ["--out", str(out)], env=env, capture_output=True, text=True)
-            times[label] = time.perf_counter() - t0
-            print(f"wiltfit fit, new process, {label} cache: {times[label]:.1f} s (exit {p.returncode})", flush=True)
-        print(f"  a warm cache saves {times['cold'] - times['warm']:.1f} s per process ({times['cold'] / times['warm']:.1f}x)")
+            p = subprocess.run(cmd + ["--out", str(out)], env=envs[label], capture_output=True, text=True)
+            if p.returncode not in (0, 3):
+                print(f"  {label}: exit {p.returncode}: {p.stderr.strip()[-300:]}")
+            return time.perf_counter() - t0
+
+        for label in codes:
+            print(f"wiltfit fit {r['photo']} with {what}, new process, cold cache, {label}: "
+                  f"{once(label, work / 'cli_cold'):.1f} s", flush=True)
+        for _ in range(runs):
+            for label in codes:
+                times[label].append(once(label, work / "cli_warm"))
+        for label, ts in times.items():
+            if ts:
+                print(f"  warm cache, {label}: median {np.median(ts):.1f} s (runs {', '.join(f'{t:.1f}' for t in ts)})")
+        if baseline and runs:
+            print(f"  this code is {np.median(times['baseline']) / np.median(times['this code']):.2f}x faster (medians)")
 
 
 if __name__ == "__main__":

@@ -80,7 +80,7 @@ def register(subparsers) -> None:
     p.add_argument("--chunk-size", type=_positive_int, default=None, metavar="K", help="rows per task (default: automatic)")
     p.add_argument("--retry-errors", action="store_true", help="fit again the rows an earlier run recorded as errors")
     p.add_argument("--solver", default="levenberg-marquardt", choices=SOLVERS, help="optimistix solver (default levenberg-marquardt)")
-    p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    p.add_argument("--no-cache", action="store_true", help="do not use the persistent cache (compiled solvers, templates)")
     p.add_argument(
         "-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
         help="no progress bar; print only errors",

@@ -103,7 +103,7 @@ def register(subparsers) -> None:
         choices=("levenberg-marquardt", "dogleg", "gauss-newton", "bfgs"),
         help="optimistix solver (default levenberg-marquardt)",
     )
-    p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
+    p.add_argument("--no-cache", action="store_true", help="do not use the persistent cache (compiled solvers, templates)")
     p.error = one_line_error(p)
     p.set_defaults(func=run)
 

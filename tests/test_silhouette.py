@@ -129,3 +129,21 @@ def test_bad_masks_and_arguments_raise():
         s.area_cm2
     with pytest.raises(WiltfitError, match="same shape"):
         mask_iou(np.ones((4, 4), bool), np.ones((4, 5), bool))
+
+
+def test_edt_equals_scipys_distance_transform():
+    from scipy import ndimage
+
+    from wiltfit.silhouette import edt
+
+    rng = np.random.default_rng(7)
+    masks = [rng.random((97, 131)) > p for p in (0.02, 0.3, 0.7, 0.98)]
+    blob = np.zeros((300, 420), bool)
+    blob[40:260, 0:400] = True  # touches the image's edge
+    one = np.ones((250, 180), bool)
+    one[3, 177] = False  # a single 0 pixel, far from most
+    for m in [*masks, blob, one, np.ones((5, 4), bool), np.zeros((6, 6), bool)]:
+        want = ndimage.distance_transform_edt(m)
+        got = edt(m)
+        assert got.dtype == np.float64 and got.shape == m.shape
+        np.testing.assert_array_equal(got, want)

@@ -43,6 +43,7 @@ from jaxtyping import Bool, Float, UInt8
 from ._errors import WiltfitError
 from .images import check_pixel, check_points, load_image
 from .outline import Outline
+from .silhouette import edt as _edt
 
 __all__ = ["ScanTemplate", "template_from_scan", "find_base_tip", "VENATIONS"]
 
@@ -264,7 +265,7 @@ def find_base_tip(
     contour = sil.contours[0]
     v, u = np.nonzero(mask)
     pts = np.column_stack([u, v]).astype(np.float64)
-    edt = ndimage.distance_transform_edt(mask)
+    edt = _edt(mask)
     info: dict = {}
 
     # (1) sinus, on the mirror axis
@@ -369,7 +370,7 @@ def find_base_tip(
             k = int(np.bincount(lab[v[near], u[near]]).argmax())
             cand = lab == k
             # Only a stalk: at least as long as it is wide beyond the blade.
-            reach = float(ndimage.distance_transform_edt(~opened)[cand].max())
+            reach = float(_edt(~opened)[cand].max())
             width = 2.0 * float(edt[cand].max())
             if reach >= width and cand.sum() < 0.1 * mask.sum():
                 petiole = cand
@@ -418,7 +419,7 @@ def _petiole_end(mask: np.ndarray):
     Tapering tips and lobes are not stalks; two stalks (a petiole and a drip tip) do not decide."""
     from scipy import ndimage
 
-    edt = ndimage.distance_transform_edt(mask)
+    edt = _edt(mask)
     r = max(2, int(round(0.1 * float(edt.max()))))
     pad = r + 1
     opened = ndimage.binary_opening(np.pad(mask, pad), structure=_disk(r))[pad:-pad, pad:-pad]
@@ -426,7 +427,7 @@ def _petiole_end(mask: np.ndarray):
         return None
     thin = mask & ~opened
     lab, n = ndimage.label(thin)
-    beyond = ndimage.distance_transform_edt(~opened)
+    beyond = _edt(~opened)
     total = int(mask.sum())
     found = []
     for k in range(1, n + 1):
@@ -601,7 +602,7 @@ def _stalk_turn(mask: np.ndarray, end: np.ndarray, outward: np.ndarray) -> float
     from scipy import ndimage
     from skimage.graph import MCP_Geometric
 
-    edt = ndimage.distance_transform_edt(mask)
+    edt = _edt(mask)
     r = max(2, int(round(0.1 * float(edt.max()))))
     opened = ndimage.binary_opening(np.pad(mask, r + 1), structure=_disk(r))[r + 1 : -r - 1, r + 1 : -r - 1]
     thin = mask & ~opened
@@ -752,7 +753,7 @@ def _centreline(blade: np.ndarray, frame: "_Frame", m: int, poly) -> np.ndarray:
     sizes = np.bincount(lab.ravel())
     sizes[0] = 0
     small = lab == int(np.argmax(sizes))
-    edt = ndimage.distance_transform_edt(small)
+    edt = _edt(small)
     cost = np.where(small, 1.0 / (edt + 0.5) ** 2, np.inf)
     sv, su = np.nonzero(small)
     cells = np.column_stack([su * step + u0, sv * step + v0]).astype(float) + 0.5 * (step - 1)

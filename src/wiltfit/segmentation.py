@@ -30,6 +30,7 @@ from jaxtyping import Bool, Float, UInt8
 
 from ._errors import WiltfitError
 from .images import check_mask, check_pixel, finite_vector, load_image
+from .silhouette import edt as _edt
 
 __all__ = [
     "segment_leaf",
@@ -274,7 +275,7 @@ def _raw_mask(image, method, background) -> _Levels:
         # Weakly green pixels count next to clearly green ones (a leaf's rim) or along a line
         # of them (a faint thin tip), not as a sparse net of noise specks over a brownish
         # stem or a tinted backdrop.
-        near = ndimage.distance_transform_edt(~core) <= 2.0
+        near = _edt(~core) <= 2.0
         grow &= near | (_line_mean(idx, 7) > low)
     else:
         grow = core
@@ -433,7 +434,7 @@ def _clean(
             if min_thickness > 0:
                 # Thin strips on their own are edges of the cabinet frame or of a tray, not
                 # plant: a leaf fragment is thicker than its petiole ever is.
-                edt = ndimage.distance_transform_edt(seed)
+                edt = _edt(seed)
                 thick = ndimage.maximum(edt, lab, np.arange(n + 1))
                 keep &= 2.0 * np.asarray(thick) - 1.0 >= min_thickness
             keep[0] = False
@@ -470,10 +471,9 @@ def _opening_edt(mask: np.ndarray, r: float) -> np.ndarray:
     """Morphological opening by a Euclidean disk of radius ``r`` px, through two distance
     transforms (exact, and fast for any radius): the pixels of ``mask`` covered by a disk of
     radius ``r`` that fits inside it."""
-    from scipy import ndimage
 
-    inner = ndimage.distance_transform_edt(np.pad(mask, 1)) > r
-    return (ndimage.distance_transform_edt(~inner) <= r)[1:-1, 1:-1] & mask
+    inner = _edt(np.pad(mask, 1)) > r
+    return (_edt(~inner) <= r)[1:-1, 1:-1] & mask
 
 
 def _follow_thin_ends(mask: np.ndarray, faint: np.ndarray, score: np.ndarray, steps: int) -> np.ndarray:
@@ -499,23 +499,30 @@ def _follow_thin_ends(mask: np.ndarray, faint: np.ndarray, score: np.ndarray, st
     thin = long[lab]
     if not thin.any():
         return mask
+    import cv2
+
     mask = mask.copy()
     piece, _ = ndimage.label(mask, structure=_EIGHT)
-    top = np.iinfo(piece.dtype).max
+    piece = piece.astype(np.float64)  # labels as floats (exact), for OpenCV's filters
+    top = float(np.iinfo(np.int32).max)
+    box = np.ones((3, 3), np.uint8)
 
+    # 3x3 maxima and minima with OpenCV (SciPy's maximum_filter / minimum_filter / binary_dilation
+    # give the same: outside the image counts as neither larger nor smaller), several times faster
     def one_piece(add):
         # new pixels next to a single piece (counting the other new pixels) take its label
-        hi = ndimage.maximum_filter(piece, size=3)
-        lo = ndimage.minimum_filter(np.where(piece > 0, piece, top), size=3)
+        hi = cv2.dilate(piece, box)
+        lo = cv2.erode(np.where(piece > 0, piece, top), box)
         return add & (hi == lo), hi
 
     for _ in range(steps):
-        nb = ndimage.convolve(mask.astype(np.int8), _EIGHT.astype(np.int8), mode="constant")
-        near = ndimage.binary_dilation(thin, structure=_EIGHT)
+        m8 = mask.astype(np.uint8)
+        nb = cv2.filter2D(m8, cv2.CV_16S, box, borderType=cv2.BORDER_CONSTANT)  # 8-neighbours and itself
+        near = cv2.dilate(thin.astype(np.uint8), box).astype(bool)
         add = faint & ~mask & near & (nb >= 1) & (nb <= 2)
         add, hi = one_piece(add)
         s = np.where(add, score, -np.inf)
-        add &= s >= ndimage.maximum_filter(s, size=3)
+        add &= s >= cv2.dilate(s, box)
         if not add.any():
             break
         piece[add] = hi[add]
@@ -585,7 +592,7 @@ def _remove_stem(
     sub = mask[v0:v1, u0:u1]
     # Unpadded: the distance to the background inside the box, so a stem cut by the border
     # keeps its width there.
-    edt = ndimage.distance_transform_edt(sub)
+    edt = _edt(sub)
     thickness = 2.0 * float(edt.max())
     thickest = np.unravel_index(int(np.argmax(edt)), edt.shape)
     band = np.zeros_like(sub)
@@ -625,7 +632,7 @@ def _remove_stem(
             line &= depth < length - 1.5 * width
         if length < _STEM_MIN_ELONGATION * (2.0 if thick else 1.0) * max(width, 1.0):
             continue
-        part = sub & (ndimage.distance_transform_edt(~line) <= 0.5 * width + 1.5)
+        part = sub & (_edt(~line) <= 0.5 * width + 1.5)
         part &= ~_opening_edt(sub, 0.75 * width + 1.0)
         part |= foot
         # The blade survives: its thickest point, and a fifth of the mask at least.
@@ -656,7 +663,7 @@ def _obstacles(unlike: np.ndarray, leaf: np.ndarray) -> np.ndarray:
 
     other = unlike & ~leaf
     apart = other & ~ndimage.binary_dilation(leaf, structure=_EIGHT, iterations=2)
-    half = float(ndimage.distance_transform_edt(leaf).max())
+    half = float(_edt(leaf).max())
     solid = _keep_touching(apart, _opening_edt(apart, max(3.0, half)))
     lab, n = ndimage.label(solid, structure=_EIGHT)
     if n:
@@ -1048,7 +1055,7 @@ def _stem_piece(part: np.ndarray, obstacles: np.ndarray | None = None) -> float:
     if v.size < 20:
         return 0.0
     sub = np.pad(part[v.min() : v.max() + 1, u.min() : u.max() + 1], 1)
-    width = 2.0 * float(ndimage.distance_transform_edt(sub).max())
+    width = 2.0 * float(_edt(sub).max())
     if float(skeletonize(sub).sum()) < _STEM_MIN_ELONGATION * max(width, 1.0):
         return 0.0
     h, w = part.shape
@@ -1063,7 +1070,6 @@ def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:
     ``_STEM_GAP_MAX_PX`` of a smaller piece that is not one. The stem of a thin edge-on leaf,
     cut from it by a blurred junction, can outweigh the blade, and the blade's thin start may
     be lost to the segmentation, so its piece may begin some way off."""
-    from scipy import ndimage
     from skimage.morphology import skeletonize
 
     sizes = np.bincount(lab.ravel(), minlength=n + 1)
@@ -1080,10 +1086,10 @@ def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:
     if not width:
         return big
     sk = skeletonize(part)
-    w_sk = 2.0 * ndimage.distance_transform_edt(part)[sk]
+    w_sk = 2.0 * _edt(part)[sk]
     if w_sk.size == 0 or float(w_sk.max()) > _STEM_UNIFORM * float(np.median(w_sk)):
         return big
-    d = ndimage.distance_transform_edt(~part)
+    d = _edt(~part)
     for k in order[1:]:
         if sizes[k] < 0.1 * sizes[big]:
             break
@@ -1111,7 +1117,7 @@ def _detached_stem(leaf: np.ndarray, other: np.ndarray, obstacles: np.ndarray | 
     out = np.zeros_like(leaf)
     if not other.any():
         return out
-    d_leaf = ndimage.distance_transform_edt(~leaf)
+    d_leaf = _edt(~leaf)
     lab, n = ndimage.label(other, structure=_EIGHT)
     sizes = np.bincount(lab.ravel(), minlength=n + 1)
     best, size = 0, 0
@@ -1169,7 +1175,7 @@ def split_stem(mask: Bool[np.ndarray, "H W"], *, max_width_ratio: float = 0.6) -
 
     m = check_mask(mask, "mask", min_pixels=1)
     H, W = m.shape
-    edt = ndimage.distance_transform_edt(m)
+    edt = _edt(m)
     R = float(edt.max())
     border = np.zeros_like(m)
     border[0, :] = border[-1, :] = border[:, 0] = border[:, -1] = True

@@ -56,6 +56,22 @@ def signed_distance(mask: Bool[np.ndarray, "H W"]) -> Float[np.ndarray, "H W"]:
     return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(float)
 
 
+def edt(mask) -> Float[np.ndarray, "H W"]:
+    """``scipy.ndimage.distance_transform_edt(mask)``'s values, a few times faster: each pixel's
+    exact Euclidean distance to the nearest 0 (False) pixel, 0 on them, px (OpenCV's precise
+    transform, its float32 distances rounded to the exact ``sqrt`` of an integer; exact while
+    distances stay below 2000 px). Without a 0 pixel it is SciPy's."""
+    import cv2
+
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    if m.size == 0 or m.all():
+        from scipy import ndimage
+
+        return ndimage.distance_transform_edt(m)
+    d = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float64)
+    return np.sqrt(np.rint(d * d))
+
+
 def _ring_area(c: np.ndarray) -> float:
     """Signed area in the (u, -v) frame: positive = counter-clockwise as seen on screen."""
     u, v = c[:, 0], -c[:, 1]

@@ -147,3 +147,19 @@ def test_edt_equals_scipys_distance_transform():
         got = edt(m)
         assert got.dtype == np.float64 and got.shape == m.shape
         np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("r", [1, 2, 3, 5, 8])
+def test_disk_opening_equals_scipys_binary_opening(r):
+    from scipy import ndimage
+
+    from wiltfit.silhouette import disk_opening
+
+    rng = np.random.default_rng(r)
+    y, x = np.mgrid[-r : r + 1, -r : r + 1]
+    disk = x * x + y * y <= r * r
+    blobs = ndimage.binary_dilation(rng.random((120, 160)) > 0.995, iterations=r + 2)
+    thin = np.zeros((40, 60), bool)
+    thin[10:12, 5:55] = True  # nothing survives the erosion
+    for m in [blobs, blobs | (rng.random(blobs.shape) > 0.9), thin, np.ones((30, 30), bool)]:
+        np.testing.assert_array_equal(disk_opening(m, r), ndimage.binary_opening(m, structure=disk))

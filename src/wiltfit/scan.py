@@ -43,7 +43,7 @@ from jaxtyping import Bool, Float, UInt8
 from ._errors import WiltfitError
 from .images import check_pixel, check_points, load_image
 from .outline import Outline
-from .silhouette import edt as _edt
+from .silhouette import disk_opening, edt as _edt
 
 __all__ = ["ScanTemplate", "template_from_scan", "find_base_tip", "VENATIONS"]
 
@@ -355,8 +355,7 @@ def find_base_tip(
 
     # Cut the petiole off: the thin part of the leaf at the base end.
     r = max(2, int(round(0.1 * float(edt.max()))))
-    pad = r + 1
-    opened = ndimage.binary_opening(np.pad(mask, pad), structure=_disk(r))[pad:-pad, pad:-pad]
+    opened = disk_opening(mask, r)
     thin = mask & ~opened
     lab, n = ndimage.label(thin)
     length_all = float(np.ptp(pts @ (d_sym if info["rule"].startswith("sinus") else d)))
@@ -421,8 +420,7 @@ def _petiole_end(mask: np.ndarray):
 
     edt = _edt(mask)
     r = max(2, int(round(0.1 * float(edt.max()))))
-    pad = r + 1
-    opened = ndimage.binary_opening(np.pad(mask, pad), structure=_disk(r))[pad:-pad, pad:-pad]
+    opened = disk_opening(mask, r)
     if not opened.any():
         return None
     thin = mask & ~opened
@@ -604,7 +602,7 @@ def _stalk_turn(mask: np.ndarray, end: np.ndarray, outward: np.ndarray) -> float
 
     edt = _edt(mask)
     r = max(2, int(round(0.1 * float(edt.max()))))
-    opened = ndimage.binary_opening(np.pad(mask, r + 1), structure=_disk(r))[r + 1 : -r - 1, r + 1 : -r - 1]
+    opened = disk_opening(mask, r)
     thin = mask & ~opened
     lab, n = ndimage.label(thin, structure=np.ones((3, 3), bool))
     if n == 0:

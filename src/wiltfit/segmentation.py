@@ -30,7 +30,7 @@ from jaxtyping import Bool, Float, UInt8
 
 from ._errors import WiltfitError
 from .images import check_mask, check_pixel, finite_vector, load_image
-from .silhouette import edt as _edt
+from .silhouette import disk_opening, edt as _edt
 
 __all__ = [
     "segment_leaf",
@@ -425,7 +425,7 @@ def _clean(
 
     seed = levels.core
     if open_radius > 0:
-        seed = ndimage.binary_opening(seed, structure=_disk(open_radius))
+        seed = disk_opening(seed, open_radius)
     if min_area > 0 or min_thickness > 0:
         lab, n = ndimage.label(seed)
         if n:
@@ -468,12 +468,9 @@ def _half_contrast(mask: np.ndarray, contrast: np.ndarray, seed: np.ndarray) -> 
 
 
 def _opening_edt(mask: np.ndarray, r: float) -> np.ndarray:
-    """Morphological opening by a Euclidean disk of radius ``r`` px, through two distance
-    transforms (exact, and fast for any radius): the pixels of ``mask`` covered by a disk of
-    radius ``r`` that fits inside it."""
-
-    inner = _edt(np.pad(mask, 1)) > r
-    return (_edt(~inner) <= r)[1:-1, 1:-1] & mask
+    """Morphological opening by a Euclidean disk of radius ``r`` px: the pixels of ``mask``
+    covered by a disk of radius ``r`` that fits inside it (:func:`wiltfit.silhouette.disk_opening`)."""
+    return disk_opening(mask, r)
 
 
 def _follow_thin_ends(mask: np.ndarray, faint: np.ndarray, score: np.ndarray, steps: int) -> np.ndarray:
@@ -1182,8 +1179,7 @@ def split_stem(mask: Bool[np.ndarray, "H W"], *, max_width_ratio: float = 0.6) -
     if not (m & border).any():
         return m, None
     for r in range(1, max(1, int(max_width_ratio * R)) + 1):
-        pad = r + 1
-        opened = ndimage.binary_opening(np.pad(m, pad), structure=_disk(r))[pad:-pad, pad:-pad]
+        opened = disk_opening(m, r)
         if not opened.any():
             break
         lab_core, n_core = ndimage.label(opened)

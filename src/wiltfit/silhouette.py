@@ -72,6 +72,18 @@ def edt(mask) -> Float[np.ndarray, "H W"]:
     return np.sqrt(np.rint(d * d))
 
 
+def disk_opening(mask, r: float) -> Bool[np.ndarray, "H W"]:
+    """Morphological opening of ``mask`` by the disk ``x² + y² <= r²`` (outside the image counts
+    as background): the pixels covered by a disk that fits inside the mask. The same as
+    ``scipy.ndimage.binary_opening`` with that disk, through two exact distance transforms
+    (:func:`edt`): fast for any radius."""
+    m = np.asarray(mask, dtype=bool)
+    inner = edt(np.pad(m, 1)) > r
+    if not inner.any():  # nothing survives the erosion
+        return np.zeros_like(m)
+    return (edt(~inner) <= r)[1:-1, 1:-1] & m
+
+
 def _ring_area(c: np.ndarray) -> float:
     """Signed area in the (u, -v) frame: positive = counter-clockwise as seen on screen."""
     u, v = c[:, 0], -c[:, 1]

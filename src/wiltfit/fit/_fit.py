@@ -257,8 +257,10 @@ def prefetch(template, *, view: str = "side", solver: str = "levenberg-marquardt
     args = make_args(lay.arrays, [ViewTarget.from_mask(mask, views[0].camera)], STAGES["profile"].replace(incline=incline),
                      y_ref=y_ref, base_known=known, robust_px=robust)
     sol = get_solver(solver, max_steps)
-    sol.prepare(np.zeros((1, lay.n_params)), args)
+    # in the order the fit needs them: scoring, solving, then the world the result reads
     sol.prepare_loss(np.zeros((SCORE_CHUNK, lay.n_params)), _score_args(lay, views, incline, y_ref, known, robust))
+    sol.prepare(np.zeros((1, lay.n_params)), args)
+    sol.world.lower(jnp.zeros(lay.n_params), args.tpl, 1).compile()
 
 
 def _outline_gap(res: FitResult, views) -> float:

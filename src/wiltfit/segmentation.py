@@ -294,7 +294,7 @@ def _raw_mask(image, method, background) -> _Levels:
             # just like one.
             cd, ratio = _shadow_invariant_distance(image, background)
             shadow = (cd < 8.0) & (ratio > 0.4) & (ratio < 0.95) & (dist < 30.0)
-            shadow = _keep_touching(shadow, _opening_edt(shadow, 3.0))
+            shadow = _keep_touching(shadow, disk_opening(shadow, 3.0))
             t = _otsu(dist, _FLOOR["background"])
             noise = _backdrop_level(dist, core | (dist > t))
             far = (dist > t) & ~shadow
@@ -306,7 +306,7 @@ def _raw_mask(image, method, background) -> _Levels:
             # plant. Thin additions (a stem, a dark tip: nowhere 5 px wide) do not count: a
             # stem is cut off later, by width.
             extra = grown & ~green
-            thick = _opening_edt(extra, 2.5)
+            thick = disk_opening(extra, 2.5)
             if thick.sum() > _MAX_BACKGROUND_GAIN * green.sum():
                 # the solid pieces and their rims go; a thin part (a dried tip) stays
                 grown &= ~ndimage.binary_dilation(thick, structure=_EIGHT, iterations=2, mask=extra)
@@ -442,7 +442,7 @@ def _clean(
     mask = _keep_touching(levels.grow | seed, seed)
     if levels.thin is not None:
         low = _keep_touching(levels.thin | mask, mask)
-        mask = mask | (low & ~_opening_edt(low, 2.0))
+        mask = mask | (low & ~disk_opening(low, 2.0))
     if levels.contrast is not None:
         mask = _half_contrast(mask, levels.contrast, seed)
     mask = _follow_thin_ends(mask, levels.faint, levels.score, _FOLLOW_STEPS)
@@ -467,12 +467,6 @@ def _half_contrast(mask: np.ndarray, contrast: np.ndarray, seed: np.ndarray) -> 
     return _keep_touching(keep, seed & keep)
 
 
-def _opening_edt(mask: np.ndarray, r: float) -> np.ndarray:
-    """Morphological opening by a Euclidean disk of radius ``r`` px: the pixels of ``mask``
-    covered by a disk of radius ``r`` that fits inside it (:func:`wiltfit.silhouette.disk_opening`)."""
-    return disk_opening(mask, r)
-
-
 def _follow_thin_ends(mask: np.ndarray, faint: np.ndarray, score: np.ndarray, steps: int) -> np.ndarray:
     """Extend the thin parts of ``mask`` at their ends into barely foreground pixels.
 
@@ -486,7 +480,7 @@ def _follow_thin_ends(mask: np.ndarray, faint: np.ndarray, score: np.ndarray, st
     """
     from scipy import ndimage
 
-    thin = mask & ~_opening_edt(mask, 2.0)
+    thin = mask & ~disk_opening(mask, 2.0)
     lab, n = ndimage.label(thin, structure=_EIGHT)
     if n == 0:
         return mask
@@ -630,7 +624,7 @@ def _remove_stem(
         if length < _STEM_MIN_ELONGATION * (2.0 if thick else 1.0) * max(width, 1.0):
             continue
         part = sub & (_edt(~line) <= 0.5 * width + 1.5)
-        part &= ~_opening_edt(sub, 0.75 * width + 1.0)
+        part &= ~disk_opening(sub, 0.75 * width + 1.0)
         part |= foot
         # The blade survives: its thickest point, and a fifth of the mask at least.
         if (thick or not part[thickest]) and (sub & ~(stem | part)).sum() >= 0.2 * sub.sum():
@@ -661,7 +655,7 @@ def _obstacles(unlike: np.ndarray, leaf: np.ndarray) -> np.ndarray:
     other = unlike & ~leaf
     apart = other & ~ndimage.binary_dilation(leaf, structure=_EIGHT, iterations=2)
     half = float(_edt(leaf).max())
-    solid = _keep_touching(apart, _opening_edt(apart, max(3.0, half)))
+    solid = _keep_touching(apart, disk_opening(apart, max(3.0, half)))
     lab, n = ndimage.label(solid, structure=_EIGHT)
     if n:
         big = np.bincount(lab.ravel()) >= 0.25 * leaf.sum()

@@ -42,8 +42,8 @@ class Persistent:
         self._lock = threading.Lock()
 
     def __call__(self, *args):
-        call, leaves = self._program(args, compile=False)
-        return call(*leaves)
+        call, leaves, flat = self._program(args, compile=False)
+        return call(*leaves) if flat else call(*args)
 
     def prepare(self, *args) -> None:
         """Load (or export) and compile the program for calls like ``self(*args)`` without
@@ -52,7 +52,9 @@ class Persistent:
         self._program(args, compile=True)
 
     def _program(self, args, *, compile: bool):
-        """``(call, leaves)``: the callable for ``args``' kind and ``args`` as its flat arrays."""
+        """``(call, leaves, flat)``: the callable for ``args``' kind, ``args`` as its flat
+        arrays, and whether it takes those (an exported program) or ``args`` (``fn`` itself,
+        without a cache folder)."""
         folder = jax.config.jax_compilation_cache_dir
         leaves, treedef = jax.tree_util.tree_flatten(args)
         # device_put, not jnp.asarray: the same arrays, without a small program per shape
@@ -63,16 +65,17 @@ class Persistent:
             entry = self._loaded.get(kind)
             if entry is None:
                 if not folder:
-                    call = jax.jit(lambda *xs: self.fn(*jax.tree_util.tree_unflatten(treedef, list(xs))))
+                    entry = [self.fn, False, False]
                 else:  # the file's name (a hash) only on a process's first call of a kind
                     sig = repr((self.name, str(treedef), shapes, code_version()))
                     key = hashlib.sha256(sig.encode()).hexdigest()[:40]
-                    call = self._load(Path(folder) / "wiltfit-export" / f"{key}.bin", treedef, leaves)
-                entry = self._loaded[kind] = [call, False]
-            if compile and not entry[1] and hasattr(entry[0], "lower"):
-                entry[0].lower(*leaves).compile()  # JAX keeps it for the calls to come
+                    entry = [self._load(Path(folder) / "wiltfit-export" / f"{key}.bin", treedef, leaves), False, True]
+                self._loaded[kind] = entry
+            call, compiled, flat = entry
+            if compile and not compiled and hasattr(call, "lower"):
+                call.lower(*(leaves if flat else args)).compile()  # JAX keeps it for the calls to come
                 entry[1] = True
-        return entry[0], leaves
+        return call, leaves, flat
 
     def _load(self, path: Path, treedef, leaves):
         from jax import export

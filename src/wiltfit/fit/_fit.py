@@ -154,8 +154,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
 
 
     def args_for(stage):
-        stage = stage.replace(incline=incline)
-        return make_args(lay.arrays, targets, stage, y_ref=y_ref, base_known=known, robust_px=robust)
+        return _stage_args(lay, targets, stage, incline, y_ref, known, robust)
 
     steps = 0
     sol1 = get_solver(solver, min(max_steps, STAGE1_STEPS))
@@ -230,10 +229,15 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     return res
 
 
+def _stage_args(lay, targets, stage, incline, y_ref, known, robust):
+    """A stage's arguments for the solver, with the fit's inclination prior."""
+    return make_args(lay.arrays, targets, stage.replace(incline=incline), y_ref=y_ref, base_known=known, robust_px=robust)
+
+
 def _score_args(lay, views, incline, y_ref, known, robust):
     """Stage 0's arguments: the first stage's, on fewer silhouette samples."""
     coarse = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf, **SCORE_SAMPLES) for v in views]
-    return make_args(lay.arrays, coarse, STAGES["profile"].replace(incline=incline), y_ref=y_ref, base_known=known, robust_px=robust)
+    return _stage_args(lay, coarse, STAGES["profile"], incline, y_ref, known, robust)
 
 
 def prefetch(template, *, view: str = "side", solver: str = "levenberg-marquardt", max_steps: int = 60) -> None:
@@ -254,8 +258,7 @@ def prefetch(template, *, view: str = "side", solver: str = "levenberg-marquardt
     views = [View.orthographic(mask, px_per_cm=4.0, view=view, base=(8.0, 24.0))]
     incline = TOP_INCLINE if top_only else 0.0
     y_ref, known, robust = np.zeros(lay.n_params), [True], [1.0]
-    args = make_args(lay.arrays, [ViewTarget.from_mask(mask, views[0].camera)], STAGES["profile"].replace(incline=incline),
-                     y_ref=y_ref, base_known=known, robust_px=robust)
+    args = _stage_args(lay, [ViewTarget.from_mask(mask, views[0].camera)], STAGES["profile"], incline, y_ref, known, robust)
     sol = get_solver(solver, max_steps)
     # in the order the fit needs them: scoring, solving, then the world the result reads
     sol.prepare_loss(np.zeros((SCORE_CHUNK, lay.n_params)), _score_args(lay, views, incline, y_ref, known, robust))

@@ -362,3 +362,51 @@ def test_base_and_tip_of_independent_scans_that_once_went_wrong(seed):
     length = np.linalg.norm(case.scan_base_px - case.scan_tip_px)
     assert np.linalg.norm(base - case.scan_base_px) <= 0.05 * length
     assert np.linalg.norm(tip - case.scan_tip_px) <= 0.05 * length
+
+
+def _pointed_leaf(petiole: bool = False, spike: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A green leaf on white with tapering ends (concave sides: a cuneate base narrowing to a
+    point, as on an obovate leaf), and secondaries
+    opening toward the right end, the tip; optionally a petiole (parallel sides, green like the
+    blade, so only its shape tells it) at the base, and an acuminate spike ``spike`` times the
+    length long at the tip. Returns the image, the base (the blade's left point, where a petiole
+    joins it) and the tip (the spike's end), px."""
+    import cv2
+
+    L, W, x0, yc = 440.0, 160.0, 120.0, 170.0
+    x = np.linspace(0.0, L, 200)
+    half = 0.5 * W * (1.0 - (2.0 * x / L - 1.0) ** 2) ** 1.5
+    ring = np.concatenate([np.column_stack([x0 + x, yc - half]), np.column_stack([x0 + x, yc + half])[::-1]])
+    img = np.full((340, 760, 3), 245, np.uint8)
+    cv2.fillPoly(img, [np.round(ring * 4).astype(np.int32)], (40, 140, 40), lineType=cv2.LINE_AA, shift=2)
+    tip = np.array([x0 + L, yc])
+    if spike:
+        # the spike: a thin taper beyond the blade's point, 5 px wide where it leaves it
+        s = spike * L
+        tri = np.array([[x0 + L - 12.0, yc - 2.5], [x0 + L + s, yc], [x0 + L - 12.0, yc + 2.5]])
+        cv2.fillPoly(img, [np.round(tri * 4).astype(np.int32)], (40, 140, 40), lineType=cv2.LINE_AA, shift=2)
+        tip = np.array([x0 + L + s, yc])
+    if petiole:
+        cv2.line(img, (int(x0) + 4, int(yc)), (int(x0) - 70, int(yc)), (40, 140, 40), 7)
+    cv2.line(img, (int(x0) + 5, int(yc)), (int(x0 + L) - 5, int(yc)), (20, 90, 20), 3)
+    for xv in range(int(x0) + 80, int(x0 + L) - 100, 30):
+        for side in (-1, 1):
+            cv2.line(img, (xv, int(yc)), (xv + 40, int(yc) + side * 50), (20, 90, 20), 2)
+    return img, np.array([x0, yc]), tip
+
+
+@pytest.mark.parametrize("petiole,spike", [(False, 0.0), (True, 0.0), (False, 0.08), (True, 0.08)])
+def test_a_tapering_base_stays_whole_a_petiole_is_cut_and_a_thin_tip_is_followed_to_its_apex(petiole, spike):
+    """A cuneate base tapers to a point: it is blade, not a petiole, and the base is its point.
+    A petiole (parallel sides) is cut off where it meets the blade. An acuminate tip runs on as a
+    thin spike past where the leaf's axis meets its side: the tip is the spike's end."""
+    from wiltfit.segmentation import segment_leaf
+
+    img, base0, tip0 = _pointed_leaf(petiole, spike)
+    base, tip, info = find_base_tip(segment_leaf(img, remove_stem=False), img)
+    L = float(np.linalg.norm(tip0 - base0))
+    # a petiole joins the narrowing wedge where the wedge is hardly wider than the petiole: the
+    # mask shows the junction only that far (3.3 % of the length from the wedge's point here)
+    assert np.linalg.norm(base - base0) <= (0.04 if petiole else 0.015) * L, (info["rule"], base, base0)
+    assert np.linalg.norm(tip - tip0) <= 0.015 * L, (info["rule"], tip, tip0)
+    assert bool(info["petiole"].any()) == petiole

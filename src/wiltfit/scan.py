@@ -367,11 +367,9 @@ def find_base_tip(
         near = (dist < 0.05 * length_all) & thin[v, u]
         if near.any():
             k = int(np.bincount(lab[v[near], u[near]]).argmax())
-            cand = lab == k
+            cand = _stalk_part(lab == k, _edt(~opened))
             # Only a stalk: at least as long as it is wide beyond the blade.
-            reach = float(_edt(~opened)[cand].max())
-            width = 2.0 * float(edt[cand].max())
-            if reach >= width and cand.sum() < 0.1 * mask.sum():
+            if cand is not None and cand.sum() < 0.1 * mask.sum():
                 petiole = cand
                 blade_lab, nb = ndimage.label(mask & ~petiole)
                 sizes = np.bincount(blade_lab.ravel())
@@ -395,8 +393,13 @@ def find_base_tip(
         reach = float(np.linalg.norm(bcont - base, axis=1).max())
         if float(np.linalg.norm(tip - base)) < _AXIS_EXIT_REACH * reach:
             tip = _far_tip(blade, bcont, base)
+        # an acuminate tip runs on past where the axis leaves the blade (the axis meets one of
+        # its sides): its apex
+        tip = _apex(bcont, base, tip, _APEX_REACH)
     else:
         tip = _far_tip(blade, bcont, base)
+        if info["rule"] != "curled tip":  # a hook is followed to its end, not its outer bend
+            tip = _apex(bcont, base, tip, _APEX_REACH_FAR)
     info["petiole"] = petiole
     info["blade"] = blade
     return base, tip, info
@@ -409,6 +412,81 @@ _PETIOLE_FILL = 0.7
 #: A tip where the mirror axis leaves the blade is taken if it is at least this fraction of the
 #: blade's greatest reach from the base.
 _AXIS_EXIT_REACH = 0.85
+
+#: How far (a fraction of the base-tip distance) from a tip found where the mirror axis leaves
+#: the blade, or farthest from the base along paths inside it, its apex is looked for.
+_APEX_REACH = 0.1
+_APEX_REACH_FAR = 0.02
+
+
+def _apex(contour: np.ndarray, base: np.ndarray, tip: np.ndarray, reach: float) -> np.ndarray:
+    """The blade's end beyond ``tip`` along the base→tip direction: of the boundary within
+    ``reach`` (a fraction of the base-tip distance) of ``tip``, the point farthest along that
+    direction (the middle of the run within half a pixel of it), if the blade is pointed there:
+    it runs on at least as far as the blade is wide across the chord at ``tip``, and lies no farther
+    to the side than it runs on, plus 2 px. A rounded tip (wide where the axis leaves it, its
+    farthest point wandering with the pixels) and a notched one (its lobes lie to the sides)
+    keep ``tip``."""
+    tip = np.asarray(tip, float)
+    chord = tip - np.asarray(base, float)
+    L = float(np.linalg.norm(chord))
+    if L <= 0:
+        return tip
+    d = chord / L
+    near = np.flatnonzero(np.linalg.norm(contour - tip, axis=1) <= reach * L)
+    if near.size == 0:
+        return tip
+    proj = (contour[near] - base) @ d
+    i = int(np.argmax(proj))
+    apex = _middle_of_run(contour, near[proj >= proj[i] - 0.5], near[i])
+    on = float((apex - base) @ d) - L
+    lateral = lambda p: (p[..., 1] - base[1]) * d[0] - (p[..., 0] - base[0]) * d[1]  # noqa: E731
+    side = abs(float(lateral(apex)))
+    # the blade's width across the chord at ``tip``: a pointed tip is narrow there
+    slab = np.abs((contour - base) @ d - L) <= 1.0
+    width = float(np.ptp(lateral(contour[slab]))) if slab.sum() >= 2 else 0.0
+    return apex if on > 0 and side <= on + 2.0 and on >= width else tip
+
+
+#: A stalk's widths (pixels per 1-px step away from the blade; their 25th percentile) are at
+#: least this fraction of their 75th percentile: nearly parallel sides. A
+#: tapering end (a cuneate base, an acute tip) narrows steadily to a point.
+_STALK_PARALLEL = 0.6
+#: Where a stalk widens into the blade: its width beyond this multiple of its own (plus a pixel).
+_STALK_WIDENS = 1.5
+
+
+def _stalk_part(part: np.ndarray, beyond: np.ndarray) -> np.ndarray | None:
+    """The stalk in a thin part of the leaf (what an opening removes at an end), or None.
+
+    ``beyond`` is each pixel's distance from the opened blade. The part's width at each 1-px
+    step of that distance is the count of its pixels there. A petiole keeps its width to its
+    end; where it joins a tapering blade (a cuneate base) the width grows toward the blade. The
+    stalk starts at the first step (from the blade) no wider than ``_STALK_WIDENS`` times its own
+    width (the median over its outer half), and is taken if its sides
+    are nearly parallel (``_STALK_PARALLEL``) and it is at least as long as it is wide; a part
+    that only tapers to a point (the wedge of a cuneate base, with no petiole) is no stalk."""
+    d = beyond[part]
+    levels = np.floor(d).astype(int)
+    width = np.bincount(levels).astype(float)
+    top = len(width) - 1
+    if top < 2:
+        return None
+    outer = width[top // 2 : top]  # the outer half, less the last (rounded) step
+    own = float(np.median(outer)) if outer.size else float(width[top])
+    # from the blade outward, the first step no wider than the stalk (a stalk's own far end
+    # may widen again: the cut end, or a pulvinus)
+    first = int(np.argmax(width > 0))
+    start = first + int(np.argmax(width[first : top + 1] <= _STALK_WIDENS * own + 1.0))
+    stalk = width[start:top]
+    if stalk.size < 2 or (top + 1 - start) < own:
+        return None
+    q25, q75 = np.percentile(stalk, [25, 75])
+    if q25 < _STALK_PARALLEL * q75:
+        return None
+    out = np.zeros_like(part)
+    out[part] = levels >= start
+    return out
 
 
 def _petiole_end(mask: np.ndarray):

@@ -21,10 +21,11 @@ into a hook), else the end that is brown or woody while the other is green (a pe
 end of the leaf's one parallel-sided stalk, else the end the secondary veins open toward is the
 tip, else the end holding more of the leaf's area (tips are acute or acuminate more often than
 bases). A
-petiole there is cut off and the base put where it met the blade. The tip is the physical end
-of the blade: the point farthest from the base along paths inside it, so a curled tip is
-followed to its end; for a nearly symmetric leaf told apart by shape alone, where the mirror
-axis leaves the blade. Where the straight base→tip chord would leave the blade (a curved leaf),
+petiole there (a stalk with parallel sides; the wedge of a cuneate base is blade) is cut off
+and the base put where it met the blade. The tip is the physical end of the blade: the point
+farthest from the base along paths inside it, so a curled tip is followed to its end; for a
+nearly symmetric leaf told apart by shape alone, where the mirror axis leaves the blade, or
+the apex of a pointed tip that runs on past it. Where the straight base→tip chord would leave the blade (a curved leaf),
 the midvein follows the blade's centreline. This works on the shipped scans (elongated,
 cordate and lobed leaves, at any turn); it can pick the wrong end of an elliptic leaf whose
 base is not browner or broader than its tip — pass ``base=`` and ``tip=`` there.
@@ -240,13 +241,16 @@ def find_base_tip(
     4. **blunt** — otherwise the end whose last 25 % holds more of the leaf's area is the base
        (tips are acute or acuminate more often than bases).
 
-    A petiole at the base (the thin stalk an opening at a tenth of the blade's width removes) is
-    cut off, and the base is where it met the blade. The tip is the physical end of the blade:
-    the boundary point farthest from the base along paths inside the blade (the middle of the
-    boundary within 1 % of that distance), so that a curled tip is followed to its end; after
-    rules 3c and 4 (a nearly symmetric leaf, its ends told apart by shape alone; a rounded tip's
-    farthest point wanders with the pixels) it is where the mirror axis leaves the blade, and
-    after rule 1 the farthest point the base sees in a straight line.
+    A petiole at the base (the thin stalk an opening at a tenth of the blade's width removes,
+    from where it is no wider than its own width on, if its sides are nearly parallel: the
+    tapering wedge of a cuneate base is blade) is cut off, and the base is where it met the
+    blade. The tip is the physical end of the blade: the boundary point farthest from the base
+    along paths inside the blade (the middle of the boundary within 1 % of that distance), so
+    that a curled tip is followed to its end; after rules 3c and 4 (a nearly symmetric leaf, its
+    ends told apart by shape alone; a rounded tip's farthest point wanders with the pixels) it is
+    where the mirror axis leaves the blade, and after rule 1 the farthest point the base sees in
+    a straight line. Except after rule 2, a pointed tip that runs on past that point (an
+    acuminate tip the axis meets on its side) is followed to its apex (:func:`_apex`).
 
     Returns
     -------
@@ -367,8 +371,8 @@ def find_base_tip(
         near = (dist < 0.05 * length_all) & thin[v, u]
         if near.any():
             k = int(np.bincount(lab[v[near], u[near]]).argmax())
+            # only a stalk (parallel sides, at least as long as it is wide beyond the blade)
             cand = _stalk_part(lab == k, _edt(~opened))
-            # Only a stalk: at least as long as it is wide beyond the blade.
             if cand is not None and cand.sum() < 0.1 * mask.sum():
                 petiole = cand
                 blade_lab, nb = ndimage.label(mask & ~petiole)
@@ -423,10 +427,10 @@ def _apex(contour: np.ndarray, base: np.ndarray, tip: np.ndarray, reach: float) 
     """The blade's end beyond ``tip`` along the base→tip direction: of the boundary within
     ``reach`` (a fraction of the base-tip distance) of ``tip``, the point farthest along that
     direction (the middle of the run within half a pixel of it), if the blade is pointed there:
-    it runs on at least as far as the blade is wide across the chord at ``tip``, and lies no farther
-    to the side than it runs on, plus 2 px. A rounded tip (wide where the axis leaves it, its
-    farthest point wandering with the pixels) and a notched one (its lobes lie to the sides)
-    keep ``tip``."""
+    it runs on at least as far as the blade is wide across the chord at ``tip``, and lies no
+    farther to the side than it runs on, plus 2 px. A rounded tip (wide where the axis leaves
+    it, its farthest point wandering with the pixels) and a notched one (its lobes lie to the
+    sides) keep ``tip``."""
     tip = np.asarray(tip, float)
     chord = tip - np.asarray(base, float)
     L = float(np.linalg.norm(chord))
@@ -440,7 +444,10 @@ def _apex(contour: np.ndarray, base: np.ndarray, tip: np.ndarray, reach: float) 
     i = int(np.argmax(proj))
     apex = _middle_of_run(contour, near[proj >= proj[i] - 0.5], near[i])
     on = float((apex - base) @ d) - L
-    lateral = lambda p: (p[..., 1] - base[1]) * d[0] - (p[..., 0] - base[0]) * d[1]  # noqa: E731
+
+    def lateral(p):  # signed distance from the chord's line, px
+        return (p[..., 1] - base[1]) * d[0] - (p[..., 0] - base[0]) * d[1]
+
     side = abs(float(lateral(apex)))
     # the blade's width across the chord at ``tip``: a pointed tip is narrow there
     slab = np.abs((contour - base) @ d - L) <= 1.0
@@ -449,8 +456,8 @@ def _apex(contour: np.ndarray, base: np.ndarray, tip: np.ndarray, reach: float) 
 
 
 #: A stalk's widths (pixels per 1-px step away from the blade; their 25th percentile) are at
-#: least this fraction of their 75th percentile: nearly parallel sides. A
-#: tapering end (a cuneate base, an acute tip) narrows steadily to a point.
+#: least this fraction of their 75th percentile: nearly parallel sides. A tapering end (a
+#: cuneate base, an acute tip) narrows steadily to a point.
 _STALK_PARALLEL = 0.6
 #: Where a stalk widens into the blade: its width beyond this multiple of its own (plus a pixel).
 _STALK_WIDENS = 1.5
@@ -463,9 +470,9 @@ def _stalk_part(part: np.ndarray, beyond: np.ndarray) -> np.ndarray | None:
     step of that distance is the count of its pixels there. A petiole keeps its width to its
     end; where it joins a tapering blade (a cuneate base) the width grows toward the blade. The
     stalk starts at the first step (from the blade) no wider than ``_STALK_WIDENS`` times its own
-    width (the median over its outer half), and is taken if its sides
-    are nearly parallel (``_STALK_PARALLEL``) and it is at least as long as it is wide; a part
-    that only tapers to a point (the wedge of a cuneate base, with no petiole) is no stalk."""
+    width (the median over its outer half), and is taken if its sides are nearly parallel
+    (``_STALK_PARALLEL``) and it is at least as long as it is wide; a part that only tapers to a
+    point (the wedge of a cuneate base, with no petiole) is no stalk."""
     d = beyond[part]
     levels = np.floor(d).astype(int)
     width = np.bincount(levels).astype(float)

@@ -86,6 +86,18 @@ def summary(rows: list[dict]) -> dict:
     )
 
 
+def report(rows: list[dict], json_path: str | None = None) -> dict:
+    """Print the summary of ``rows`` (a row without a finite droop error is a case wiltfit
+    refused, counted in ``errors``) and write the rows and the summary to ``json_path``."""
+    ok = [r for r in rows if np.isfinite(r["droop_err_deg"])]
+    s = summary(ok)
+    s["errors"] = len(rows) - len(ok)
+    print(json.dumps(s, indent=1))
+    if json_path:
+        Path(json_path).write_text(json.dumps(dict(rows=rows, summary=s), indent=1, default=float))
+    return s
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0-9")
@@ -113,12 +125,7 @@ def main(argv=None):
         print(f"seed {seed:5d} {r['outline']:>12s} truth droop {r['truth_droop_deg']:6.1f}  droop err {r['droop_err_deg']:+6.2f} deg"
               f"  tip drop err {100 * r['tip_drop_err']:+5.1f} % L  conv {r['converged']!s:5}  outline {r['boundary_px']:5.1f}"
               f"/{r['tolerance_px']:4.1f} px  IoU {r['iou']:.3f}  {sec:4.1f} s", flush=True)
-    ok = [r for r in rows if np.isfinite(r["droop_err_deg"])]
-    s = summary(ok)
-    s["errors"] = len(rows) - len(ok)
-    print(json.dumps(s, indent=1))
-    if a.json:
-        Path(a.json).write_text(json.dumps(dict(rows=rows, summary=s), indent=1, default=float))
+    report(rows, a.json)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ Prints one line per case and the same distribution as ``fit_independent.py``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from fit_independent import parse_seeds, summary  # noqa: E402
+from fit_independent import parse_seeds, report  # noqa: E402
 
 
 def main(argv=None):
@@ -64,12 +63,7 @@ def main(argv=None):
         print(f"seed {seed:5d} truth droop {r['truth_droop_deg']:6.1f}  droop err {r['droop_err_deg']:+6.2f} deg  "
               f"tip drop err {100 * r['tip_drop_err']:+5.1f} % L  conv {r['converged']!s:5}  IoU {r['iou']:.3f}  {sec:4.1f} s",
               flush=True)
-    ok = [r for r in rows if np.isfinite(r["droop_err_deg"])]
-    s = summary(ok)
-    s["errors"] = len(rows) - len(ok)
-    print(json.dumps(s, indent=1))
-    if a.json:
-        Path(a.json).write_text(json.dumps(dict(rows=rows, summary=s), indent=1, default=float))
+    report(rows, a.json)
 
 
 if __name__ == "__main__":

@@ -410,3 +410,18 @@ def test_a_tapering_base_stays_whole_a_petiole_is_cut_and_a_thin_tip_is_followed
     assert np.linalg.norm(base - base0) <= (0.04 if petiole else 0.015) * L, (info["rule"], base, base0)
     assert np.linalg.norm(tip - tip0) <= 0.015 * L, (info["rule"], tip, tip0)
     assert bool(info["petiole"].any()) == petiole
+
+
+@pytest.mark.parametrize("seed", [0, 4])
+def test_a_broad_leaf_with_a_shallow_sinus_gets_its_base_in_the_sinus(seed):
+    """wiltfit.synth's cucumber leaf is about as broad as it is long, with a sinus at its base
+    2.9 % of the length deep, too shallow to tell the end by itself. Its principal axis runs
+    corner to corner, and the base was put on a lobe's corner, 32 % of the length from the
+    sinus. The shallow-sinus rule now looks at the mirror axis's end too."""
+    from wiltfit import synth
+
+    case = synth.make_case(seed, view="side", scan_px_per_cm=30.0)
+    tpl = template_from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+    L = float(np.linalg.norm(case.scan_tip_px - case.scan_base_px))
+    assert np.linalg.norm(tpl.base_px - case.scan_base_px) <= 0.02 * L
+    assert np.linalg.norm(tpl.tip_px - case.scan_tip_px) <= 0.02 * L

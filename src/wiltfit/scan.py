@@ -349,8 +349,17 @@ def find_base_tip(
         base_end = ends[decided] if stalk_end is None else stalk_end
         if stalk_end is None:
             # a shallow sinus at the base's end (a cordate base too shallow to decide the end
-            # by itself): the base is at its bottom, not on a lobe beside it
-            near = np.flatnonzero(np.linalg.norm(contour - base_end, axis=1) < _NOTCH_NEAR * length)
+            # by itself): the base is at its bottom, not on a lobe beside it. The end is looked
+            # at both where the principal axis leaves the leaf and where the mirror axis does
+            # (the nearer of its two ends), if that axis spans the leaf (one found askew leaves
+            # it on a side): on a broad leaf the principal axis may run to a lobe's corner, far
+            # from the sinus on the mirror axis.
+            dist = np.linalg.norm(contour - base_end, axis=1)
+            span = float(np.linalg.norm(contour[ip] - contour[im]))
+            if span >= _AXIS_EXIT_REACH * float(dist.max()):
+                sym_end = min((contour[ip], contour[im]), key=lambda e: float(np.linalg.norm(e - base_end)))
+                dist = np.minimum(dist, np.linalg.norm(contour - sym_end, axis=1))
+            near = np.flatnonzero(dist < _NOTCH_NEAR * length)
             d_near = _hull_depth(contour[near], hull)
             if near.size and float(d_near.max()) >= _NOTCH_DEPTH * length:
                 deep = near[d_near >= d_near.max() - _SINUS_FLAT * length]

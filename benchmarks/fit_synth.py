@@ -56,12 +56,15 @@ def main(argv=None):
             print(f"seed {seed}: error {e}", flush=True)
             rows.append(dict(seed=seed, converged=False, droop_err_deg=np.nan, tip_drop_err=np.nan, error=str(e)))
             continue
-        r = dict(seed=seed, converged=bool(fit.converged), iou=fit.iou, seconds=sec, truth_droop_deg=tr["droop_angle_deg"],
+        r = dict(seed=seed, converged=bool(fit.converged), message=fit.message, iou=fit.iou, seconds=sec,
+                 boundary_px=fit.boundary_px, tolerance_px=min(q["tolerance_px"] for q in fit.quality),
+                 truth_droop_deg=tr["droop_angle_deg"],
                  droop_err_deg=fit.traits.droop_angle_deg - tr["droop_angle_deg"],
                  tip_drop_err=(fit.traits.tip_drop_cm - tr["tip_drop_cm"]) / L)
         rows.append(r)
         print(f"seed {seed:5d} truth droop {r['truth_droop_deg']:6.1f}  droop err {r['droop_err_deg']:+6.2f} deg  "
-              f"tip drop err {100 * r['tip_drop_err']:+5.1f} % L  conv {r['converged']!s:5}  IoU {r['iou']:.3f}  {sec:4.1f} s",
+              f"tip drop err {100 * r['tip_drop_err']:+5.1f} % L  conv {r['converged']!s:5}  outline {r['boundary_px']:5.1f}"
+              f"/{r['tolerance_px']:4.1f} px  IoU {r['iou']:.3f}  {sec:4.1f} s",
               flush=True)
     report(rows, a.json)
 

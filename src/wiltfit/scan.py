@@ -20,15 +20,15 @@ base is the end whose thin stalk is straight while the other's curls (a drip tip
 into a hook), else the end that is brown or woody while the other is green (a petiole), else the
 end of the leaf's one parallel-sided stalk, else the end the secondary veins open toward is the
 tip, else the end holding more of the leaf's area (tips are acute or acuminate more often than
-bases). A
-petiole there (a stalk with parallel sides; the wedge of a cuneate base is blade) is cut off
-and the base put where it met the blade. The tip is the physical end of the blade: the point
-farthest from the base along paths inside it, so a curled tip is followed to its end; for a
-nearly symmetric leaf told apart by shape alone, where the mirror axis leaves the blade, or
-the apex of a pointed tip that runs on past it. Where the straight base→tip chord would leave the blade (a curved leaf),
-the midvein follows the blade's centreline. This works on the shipped scans (elongated,
-cordate and lobed leaves, at any turn); it can pick the wrong end of an elliptic leaf whose
-base is not browner or broader than its tip — pass ``base=`` and ``tip=`` there.
+bases). A petiole there (a stalk with parallel sides; the wedge of a cuneate base is blade) is
+cut off and the base put where it met the blade. The tip is the physical end of the blade: the
+point farthest from the base along paths inside it, so a curled tip is followed to its end; for
+a nearly symmetric leaf told apart by shape alone, where the mirror axis leaves the blade, or
+the apex of a pointed tip that runs on past it. Where the straight base→tip chord would leave
+the blade (a curved leaf), the midvein follows the blade's centreline. This works on the shipped
+scans (elongated, cordate and lobed leaves, at any turn); it can pick the wrong end of an
+elliptic leaf whose base is not browner or broader than its tip — pass ``base=`` and ``tip=``
+there.
 """
 
 from __future__ import annotations
@@ -488,8 +488,7 @@ def _stalk_part(part: np.ndarray, beyond: np.ndarray) -> np.ndarray | None:
     top = len(width) - 1
     if top < 2:
         return None
-    outer = width[top // 2 : top]  # the outer half, less the last (rounded) step
-    own = float(np.median(outer)) if outer.size else float(width[top])
+    own = float(np.median(width[top // 2 : top]))  # the outer half, less the last (rounded) step
     # from the blade outward, the first step no wider than the stalk (a stalk's own far end
     # may widen again: the cut end, or a pulvinus)
     first = int(np.argmax(width > 0))

@@ -373,6 +373,46 @@ def test_a_stem_larger_than_its_thin_leaf_is_not_taken_for_the_leaf(gap):
         assert np.hypot(*(np.asarray(v.camera.anchor) - base)) <= 10.0
 
 
+@pytest.mark.parametrize("gap", [0, 6])
+def test_a_pale_leaf_thinner_than_its_stem_is_found_beside_it(gap):
+    """A leaf seen edge-on only 2-5 px thick and paler than its stem is under the cleanup's
+    seeds (the greenness threshold falls between the backdrop and the stem, and no piece of the
+    leaf above it is thick enough to seed the mask): the stem alone was segmented, and fitted
+    as the leaf (leafgen seed 1727). The lone stem now sends the search to the leaf beside it."""
+    import cv2
+    from scipy import ndimage
+
+    from wiltfit.fit import photo_view
+
+    H, W = 400, 560
+    s = np.linspace(0, 1, 160)
+    arc = np.column_stack([200 + 200 * np.sin(0.6 * np.pi * s), 90 - 40 * np.sin(np.pi * s) + 120 * s**2])
+    widths = 3.5 * (1 - s) ** 0.7 + 1.0
+    leaf = np.zeros((H, W), np.uint8)
+    for (a, b), w in zip(zip(arc[:-1], arc[1:]), widths):
+        cv2.line(leaf, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), 1, max(1, int(round(w))))
+    base = arc[0]
+    away = np.array([-0.4, np.sqrt(0.84)])
+    stem = np.zeros((H, W), np.uint8)
+    cv2.line(stem, tuple(np.round(base + gap * away).astype(int)), tuple(np.round(base + 600 * away).astype(int)), 1, 9)
+    leaf, stem = leaf.astype(bool), stem.astype(bool) & ~leaf.astype(bool)
+    rng = np.random.default_rng(11 + gap)
+    img = np.empty((H, W, 3))
+    img[:] = (232, 226, 220)
+    img[stem] = (40, 100, 35)
+    img[leaf] = (100, 115, 90)
+    img = ndimage.gaussian_filter(img, (0.7, 0.7, 0))
+    img = np.clip(np.round(img + rng.normal(0, 2.0, img.shape)), 0, 255).astype(np.uint8)
+    got = segment_leaf(img)
+    # measured: IoU 0.969 (joined) and 0.923 (6 px apart; that leaf was found before too, as the
+    # piece near a lone stem's end); joined, the stem leaves a stub of 25 px (0.7 %) at the
+    # junction, as stems cut off a leaf do (the side-view tests allow 10 %). Before: IoU 0.027
+    assert got[stem].mean() <= 0.1, "the stem is taken for the leaf"
+    assert mask_iou(got, leaf) >= 0.8
+    v = photo_view(img, px_per_cm=30.0, view="side")
+    assert v.base_from_stem and np.hypot(*(np.asarray(v.camera.anchor) - base)) <= 10.0
+
+
 @pytest.mark.parametrize("stem_width", [11, 14])
 def test_a_stem_as_thick_as_a_leaf_seen_edge_on_is_cut_off(stem_width):
     """A leaf seen edge-on (12 px) is no thicker than its stem: the stem is still told apart by

@@ -774,7 +774,8 @@ def _foreground(
     open_radius: int | None,
     min_area: int | float | None,
     fill_holes: bool,
-) -> tuple[np.ndarray, np.ndarray]:
+    with_levels: bool = False,
+) -> tuple:
     image = load_image(image)
     if method not in METHODS:
         raise WiltfitError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
@@ -802,7 +803,17 @@ def _foreground(
     if levels.unlike is not None:
         unlike = np.zeros((h, w), bool)
         unlike[v0:v1, u0:u1] = levels.unlike
-    return image, full, unlike
+    if not with_levels:
+        return image, full, unlike
+    loose = np.zeros((h, w), bool)
+    loose[v0:v1, u0:u1] = levels.thin if levels.thin is not None else levels.grow
+    green = np.zeros((h, w), bool)
+    green[v0:v1, u0:u1] = levels.grow
+    faint = np.zeros((h, w), bool)
+    faint[v0:v1, u0:u1] = levels.faint
+    score = np.zeros((h, w))
+    score[v0:v1, u0:u1] = levels.score
+    return image, full, unlike, (loose, green, faint, score)
 
 
 def segment_components(
@@ -979,7 +990,7 @@ def segment_leaf_with_stem(
     h, w = img.shape[:2]
     if seed is not None:
         su, sv = _check_point(seed, "seed", h, w)
-    _, mask, unlike = _foreground(
+    _, mask, unlike, (loose, green, faint, score) = _foreground(
         img,
         method=method,
         background=background,
@@ -989,6 +1000,7 @@ def segment_leaf_with_stem(
         open_radius=open_radius,
         min_area=min_area,
         fill_holes=fill_holes,
+        with_levels=True,
     )
     if not mask.any():
         raise WiltfitError(
@@ -1011,6 +1023,19 @@ def segment_leaf_with_stem(
         return mask, mask
     else:
         leaf = lab == _largest_blade(lab, n, unlike)
+        if roi is None and _stem_alone(leaf, unlike):
+            # the only piece is a stem: a leaf seen edge-on, thinner than the cleanup's seeds
+            # and paler than the stem, may have been left out beside it
+            blade = _thin_blade_beside(leaf, loose & ~leaf, green)
+            if blade is not None:
+                blade = _follow_thin_ends(blade | leaf, faint, score, _FOLLOW_STEPS) & ~leaf
+                if fill_holes:
+                    blade = _fill_holes(blade, _MAX_HOLE_FRACTION)
+                if ndimage.label(blade | leaf, structure=_EIGHT)[1] == 1:
+                    leaf = blade | leaf  # joined: the stem is cut off below, as any stem is
+                else:
+                    whole = blade | _detached_stem(blade, leaf)
+                    return (blade if remove_stem else whole), whole
     whole = leaf
     if remove_stem:
         box = (0, 0, w, h) if roi is None else _check_roi(roi, h, w)
@@ -1061,8 +1086,6 @@ def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:
     ``_STEM_GAP_MAX_PX`` of a smaller piece that is not one. The stem of a thin edge-on leaf,
     cut from it by a blurred junction, can outweigh the blade, and the blade's thin start may
     be lost to the segmentation, so its piece may begin some way off."""
-    from skimage.morphology import skeletonize
-
     sizes = np.bincount(lab.ravel(), minlength=n + 1)
     sizes[0] = 0
     order = [int(k) for k in np.argsort(-sizes) if sizes[k] > 0]
@@ -1070,15 +1093,7 @@ def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:
     if len(order) < 2:
         return big
     part = lab == big
-    # a pot is looked for (a full-image opening) only for a strip that does not reach the border
-    width = _stem_piece(part)
-    if not width and unlike is not None:
-        width = _stem_piece(part, _obstacles(unlike, part))
-    if not width:
-        return big
-    sk = skeletonize(part)
-    w_sk = 2.0 * _edt(part)[sk]
-    if w_sk.size == 0 or float(w_sk.max()) > _STEM_UNIFORM * float(np.median(w_sk)):
+    if not _stem_alone(part, unlike):
         return big
     d = _edt(~part)
     for k in order[1:]:
@@ -1088,6 +1103,55 @@ def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:
         if float(d[other].min()) <= _STEM_GAP_MAX_PX and not _stem_piece(other):
             return k
     return big
+
+
+def _stem_alone(part: np.ndarray, unlike: np.ndarray | None) -> bool:
+    """Whether ``part`` is a stem on its own: a strip of uniform width (its widest point along
+    its centreline at most ``_STEM_UNIFORM`` times its median width) leading off the image or
+    into a pot (:func:`_stem_piece`)."""
+    from skimage.morphology import skeletonize
+
+    # a pot is looked for (a full-image opening) only for a strip that does not reach the border
+    width = _stem_piece(part)
+    if not width and unlike is not None:
+        width = _stem_piece(part, _obstacles(unlike, part))
+    if not width:
+        return False
+    w_sk = 2.0 * _edt(part)[skeletonize(part)]
+    return bool(w_sk.size) and float(w_sk.max()) <= _STEM_UNIFORM * float(np.median(w_sk))
+
+
+#: A leaf left out beside a lone stem has at least this fraction of its pixels likely green
+#: (``_Levels.grow``): a shadow or a tinted patch of backdrop has almost none.
+_BESIDE_GREEN = 0.25
+
+
+def _thin_blade_beside(stem: np.ndarray, loose: np.ndarray, green: np.ndarray) -> np.ndarray | None:
+    """The leaf that the cleanup left out beside a lone ``stem``: the largest piece of the
+    permissive level (``loose``, off the stem) within ``_STEM_GAP_MAX_PX`` of the stem that is
+    at least ``_STEM_MIN_ELONGATION`` of its widths long, has ``_BESIDE_GREEN`` of its pixels
+    ``green`` and is no stem itself (it ends freely). None if there is none."""
+    from scipy import ndimage
+    from skimage.morphology import skeletonize
+
+    lab, n = ndimage.label(loose, structure=_EIGHT)
+    if n == 0:
+        return None
+    d = _edt(~stem)
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    hits = np.bincount(lab[green & loose], minlength=n + 1)
+    best, size = 0, 0
+    for k in np.unique(lab[(d <= _STEM_GAP_MAX_PX) & (lab > 0)]):
+        if sizes[k] < 20 or sizes[k] <= size or hits[k] < _BESIDE_GREEN * sizes[k]:
+            continue
+        part = lab == k
+        v, u = np.nonzero(part)
+        sub = np.pad(part[v.min() : v.max() + 1, u.min() : u.max() + 1], 1)
+        width = max(2.0 * float(_edt(sub).max()), 1.0)
+        if float(skeletonize(sub).sum()) < _STEM_MIN_ELONGATION * width or _stem_piece(part):
+            continue
+        best, size = int(k), int(sizes[k])
+    return lab == best if best else None
 
 
 def _detached_stem(leaf: np.ndarray, other: np.ndarray, obstacles: np.ndarray | None = None) -> np.ndarray:

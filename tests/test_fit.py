@@ -112,6 +112,28 @@ def test_a_stem_hint_away_from_the_base_is_left_for_a_base_that_fits(side_fits):
     assert np.hypot(*np.subtract(hinted.pose["base_px"][0], free.pose["base_px"][0])) <= 0.05 * length_px
 
 
+def test_a_fit_from_another_base_replaces_the_stems_only_where_the_photo_prefers_it():
+    """The stem's fit is out of tolerance; the fit from every base replaces it only if its outline
+    strays visibly less, or if it converged to about the same droop. A thin leaf seen edge-on
+    looks alike from either end: a fit from the other end that converges just under the
+    tolerance, matching no better, said "converged" with a droop 25 degrees off (leafgen seed
+    1700); the stem's fit now stays, not converged, and says why."""
+    from types import SimpleNamespace
+
+    from wiltfit.fit._fit import RIVAL_DROOP_DEG, VISIBLE_PX, _free_wins
+
+    def fit(droop, converged):
+        return SimpleNamespace(traits=SimpleNamespace(droop_angle_deg=droop), converged=converged, message="")
+
+    stem = fit(10.7, False)
+    assert not _free_wins(stem, fit(-10.8, True), 3.13, 3.12)  # the other end, no better
+    assert "ambiguous" in stem.message and "-11" in stem.message
+    assert _free_wins(fit(10.7, False), fit(-10.8, True), 3.13 + VISIBLE_PX + 0.1, 3.12)  # visibly better
+    assert _free_wins(fit(10.7, False), fit(10.7 + 0.9 * RIVAL_DROOP_DEG, True), 3.13, 3.5)  # the same shape
+    quiet = fit(10.7, False)
+    assert not _free_wins(quiet, fit(10.9, False), 3.13, 3.12) and quiet.message == ""
+
+
 def test_a_solver_subclass_is_built_per_step_budget_and_shares_the_compiled_programs():
     from wiltfit.fit._objective import Solver
 

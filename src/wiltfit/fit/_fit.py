@@ -216,17 +216,41 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     if off and case.starts is None and any(v.base_from_stem for v in views):
         # The stem's base is only a hint: fitted from it, the leaf's outline is not within
         # tolerance of the photo's (a stem passing behind the blade meets the silhouette away
-        # from the base), so every base is tried, and the other fit wins if it converges or
-        # matches visibly better.
+        # from the base), so every base is tried. The other fit wins if it matches visibly
+        # better, or if it converges to about the same shape. One that converges to another
+        # shape (most often the leaf seen from its other end: edge-on, the two look alike)
+        # without matching visibly better leaves the photo undecided, and the stem, which
+        # marks the base, keeps its fit, not converged.
         free = [replace(v, base_known=False, base_from_stem=False) if v.base_from_stem else v for v in views]
         other = _fit_case(replace(case, views=free), solver, max_steps)
         other.steps += res.steps
-        gap = _outline_gap(res, views)
-        gap_other = _outline_gap(other, views)
-        if other.converged or gap_other + VISIBLE_PX < gap:
+        if _free_wins(res, other, _outline_gap(res, views), _outline_gap(other, views)):
             return other
         res.steps = other.steps
     return res
+
+
+def _free_wins(res: FitResult, other: FitResult, gap: float, gap_other: float) -> bool:
+    """Whether ``other``, fitted from every base, replaces ``res``, fitted from the stem's
+    base and not within tolerance (``gap``, ``gap_other``: :func:`_outline_gap`). It does if
+    its outline strays visibly less (by ``VISIBLE_PX``), or if it converged to about the same
+    chord droop (within ``RIVAL_DROOP_DEG``). Otherwise ``res`` stays; if ``other`` converged
+    to another shape, ``res``'s message says the photo leaves it undecided."""
+    if gap_other + VISIBLE_PX < gap:
+        return True
+    d_res, d_other = _droop_of(res), _droop_of(other)
+    if other.converged and abs(d_other - d_res) <= RIVAL_DROOP_DEG:
+        return True
+    if other.converged:
+        res.message = "; ".join(m for m in (res.message, (
+            f"ambiguous: a fit from another base matches about as well (outline {gap_other:.1f} vs {gap:.1f} px) "
+            f"with a droop of {d_other:.0f} instead of {d_res:.0f} deg")) if m)
+    return False
+
+
+def _droop_of(res: FitResult) -> float:
+    """The fit's chord droop angle, deg (NaN without traits)."""
+    return float(res.traits.droop_angle_deg) if res.traits is not None else math.nan
 
 
 def _stage_args(lay, targets, stage, incline, y_ref, known, robust):

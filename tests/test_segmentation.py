@@ -330,6 +330,12 @@ def test_a_detached_piece_of_the_tip_is_no_stem():
     fork[111:150, 48:52] = fork[111:150, 148:152] = fork[146:150, 48:152] = fork[146:200, 98:102] = True
     assert not _detached_stem(leaf, fork).any()
     assert _detached_stem(leaf, fork & (np.arange(300) < 120)[None, :]).any()  # one prong: a stem
+    # a stem's cut end against the leaf's edge, touching it twice a few px apart, is one junction
+    # (leafgen seed 1934: no base hint before)
+    notched = np.zeros_like(leaf)
+    notched[112:200, 60:72] = True
+    notched[111, 60:62] = notched[111, 70:72] = True  # 2 px from the leaf at u 60-61 and 70-71
+    assert _detached_stem(leaf, notched).any()
 
 
 @pytest.mark.parametrize("gap", [3, 12, 40])

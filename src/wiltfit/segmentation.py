@@ -1165,7 +1165,7 @@ def _detached_stem(leaf: np.ndarray, other: np.ndarray, obstacles: np.ndarray | 
     ``_STEM_MIN_ELONGATION`` of its widths long) and leads away, as :func:`remove_stem`'s stems
     do: to the image border or into an obstacle (a pot, a tray). A pot or a speck is not thin,
     and a piece of the leaf's own thin tip, cut off by the segmentation, ends freely. A stem
-    that meets the leaf in more than one place is not taken.
+    that meets the leaf in places more than two of its widths apart is not taken.
     """
     from scipy import ndimage
 
@@ -1175,7 +1175,7 @@ def _detached_stem(leaf: np.ndarray, other: np.ndarray, obstacles: np.ndarray | 
     d_leaf = _edt(~leaf)
     lab, n = ndimage.label(other, structure=_EIGHT)
     sizes = np.bincount(lab.ravel(), minlength=n + 1)
-    best, size = 0, 0
+    best, size, best_width = 0, 0, 0.0
     for k in np.unique(lab[(d_leaf <= _STEM_GAP_MAX_PX) & (lab > 0)]):
         if sizes[k] < 20 or sizes[k] <= size:
             continue
@@ -1183,7 +1183,7 @@ def _detached_stem(leaf: np.ndarray, other: np.ndarray, obstacles: np.ndarray | 
         width = _stem_piece(part, obstacles)
         if not width or float(d_leaf[part].min()) > max(_STEM_GAP_PX, _STEM_GAP_WIDTHS * width):
             continue
-        best, size = int(k), int(sizes[k])
+        best, size, best_width = int(k), int(sizes[k]), width
     if not best:
         return out
     part = lab == best
@@ -1195,10 +1195,13 @@ def _detached_stem(leaf: np.ndarray, other: np.ndarray, obstacles: np.ndarray | 
     bridge = (vv - qv) ** 2 + (uu - qu) ** 2 <= r * r
     stem = (part | bridge) & ~leaf
     # one junction: a stem that touches the leaf in two places (running past its edge) does
-    # not say which is the base
+    # not say which is the base; touches within two of its widths of each other (its cut end
+    # against a leaf's edge, a pixel apart here and there) are one junction
     contact = ndimage.binary_dilation(stem, structure=_EIGHT, iterations=2) & leaf
     if ndimage.label(contact, structure=_EIGHT)[1] != 1:
-        return out
+        cv, cu = np.nonzero(contact)
+        if not cv.size or float(np.hypot(np.ptp(cv), np.ptp(cu))) > 2.0 * best_width:
+            return out
     return stem
 
 

@@ -45,8 +45,7 @@ def parse_seeds(text: str) -> list[int]:
 def fit_case(case, *, views=("side",), source="photo"):
     """Fit one leafgen case the way a user would; returns (FitResult, seconds)."""
     import wiltfit
-    from wiltfit.fit import View, fit_views
-    from wiltfit.segmentation import segment_leaf
+    from wiltfit.fit import View, fit_views, photo_view
 
     tpl = wiltfit.LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
     if source == "photo" and len(views) == 1:  # the user's path: segmentation, stem, base
@@ -54,10 +53,10 @@ def fit_case(case, *, views=("side",), source="photo"):
         t0 = time.perf_counter()
         fit = wiltfit.fit_photo(case.photos[v], template=tpl, px_per_cm=case.px_per_cm[v], view=v)
         return fit, time.perf_counter() - t0
-    vs = []
-    for v in views:
-        mask = segment_leaf(case.photos[v]) if source == "photo" else case.masks[v]
-        vs.append(View.orthographic(mask, px_per_cm=case.px_per_cm[v], view=v))
+    if source == "photo":  # each photo as fit_photo takes it: a side view's stem, a top view's petiole
+        vs = [photo_view(case.photos[v], px_per_cm=case.px_per_cm[v], view=v) for v in views]
+    else:
+        vs = [View.orthographic(case.masks[v], px_per_cm=case.px_per_cm[v], view=v) for v in views]
     t0 = time.perf_counter()
     fit = fit_views(vs, tpl)
     return fit, time.perf_counter() - t0

@@ -117,18 +117,25 @@ def test_a_fit_from_another_base_replaces_the_stems_only_where_the_photo_prefers
     strays visibly less, or if it converged to about the same droop. A thin leaf seen edge-on
     looks alike from either end: a fit from the other end that converges just under the
     tolerance, matching no better, said "converged" with a droop 25 degrees off (leafgen seed
-    1700); the stem's fit now stays, not converged, and says why."""
+    1700); the stem's fit now stays, not converged, and says why. So it does where the stem's fit
+    is near its tolerance and another base's fit of another shape matches visibly better (seeds
+    1923 and 1934: the fit from the stem was within 2 degrees, the one from the other end 27 off)."""
     from types import SimpleNamespace
 
     from wiltfit.fit._fit import RIVAL_DROOP_DEG, VISIBLE_PX, _free_wins
 
-    def fit(droop, converged):
-        return SimpleNamespace(traits=SimpleNamespace(droop_angle_deg=droop), converged=converged, message="")
+    def fit(droop, converged, boundary=2.24, tolerance=2.0):
+        return SimpleNamespace(traits=SimpleNamespace(droop_angle_deg=droop), converged=converged, message="",
+                               quality=[dict(boundary_px=boundary, tolerance_px=tolerance)])
 
     stem = fit(10.7, False)
     assert not _free_wins(stem, fit(-10.8, True), 3.13, 3.12)  # the other end, no better
     assert "ambiguous" in stem.message and "-11" in stem.message
-    assert _free_wins(fit(10.7, False), fit(-10.8, True), 3.13 + VISIBLE_PX + 0.1, 3.12)  # visibly better
+    # visibly better, but the stem's fit is near its tolerance and the shape differs (seeds 1923, 1934)
+    assert not _free_wins(fit(10.7, False, boundary=1.4 * 2.0), fit(-10.8, True), 3.13 + VISIBLE_PX + 0.1, 3.12)
+    # visibly better, and the stem's fit is far out (a stem passing behind the blade)
+    assert _free_wins(fit(10.7, False, boundary=1.6 * 2.0), fit(-10.8, True), 3.13 + VISIBLE_PX + 0.1, 3.12)
+    assert _free_wins(fit(10.7, False), fit(12.0, False), 3.13 + VISIBLE_PX + 0.1, 3.12)  # the same shape, better
     assert _free_wins(fit(10.7, False), fit(10.7 + 0.9 * RIVAL_DROOP_DEG, True), 3.13, 3.5)  # the same shape
     quiet = fit(10.7, False)
     assert not _free_wins(quiet, fit(10.9, False), 3.13, 3.12) and quiet.message == ""

@@ -232,14 +232,20 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
 
 def _free_wins(res: FitResult, other: FitResult, gap: float, gap_other: float) -> bool:
     """Whether ``other``, fitted from every base, replaces ``res``, fitted from the stem's
-    base and not within tolerance (``gap``, ``gap_other``: :func:`_outline_gap`). It does if
-    its outline strays visibly less (by ``VISIBLE_PX``), or if it converged to about the same
-    chord droop (within ``RIVAL_DROOP_DEG``). Otherwise ``res`` stays; if ``other`` converged
-    to another shape, ``res``'s message says the photo leaves it undecided."""
-    if gap_other + VISIBLE_PX < gap:
-        return True
+    base and not within tolerance (``gap``, ``gap_other``: :func:`_outline_gap`).
+
+    It does if it converged to about the same chord droop (within ``RIVAL_DROOP_DEG``), or if
+    its outline strays visibly less (by ``VISIBLE_PX``), unless ``res`` is near its tolerance
+    (within ``NEAR_TOLERANCE`` of it in every view) and ``other`` has another shape: a thin
+    leaf seen edge-on looks alike from either end, and the stem marks which end is the base.
+    Otherwise ``res`` stays; if ``other`` converged to another shape, ``res``'s message says
+    the photo leaves it undecided."""
     d_res, d_other = _droop_of(res), _droop_of(other)
-    if other.converged and abs(d_other - d_res) <= RIVAL_DROOP_DEG:
+    same = abs(d_other - d_res) <= RIVAL_DROOP_DEG
+    if other.converged and same:
+        return True
+    near = all(q["boundary_px"] <= NEAR_TOLERANCE * q["tolerance_px"] for q in res.quality)
+    if gap_other + VISIBLE_PX < gap and (same or not near):
         return True
     if other.converged:
         res.message = "; ".join(m for m in (res.message, (
@@ -302,6 +308,10 @@ FLAT_Z = -30.0
 #: px: a wilted fit seen from above is kept only if its outline strays from the photo's less,
 #: by more than this, than the flat leaf's does (:func:`outline_distance`).
 VISIBLE_PX = 1.0
+
+#: A fit from the stem's base whose outline strays less than this factor over its tolerance
+#: is near it: another base's fit of another shape does not replace it (:func:`_free_wins`).
+NEAR_TOLERANCE = 1.5
 
 #: Two starts whose first-stage costs are within this factor explain the photo about as well.
 RIVAL_COST = 1.25

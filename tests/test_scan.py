@@ -412,6 +412,20 @@ def test_a_tapering_base_stays_whole_a_petiole_is_cut_and_a_thin_tip_is_followed
     assert bool(info["petiole"].any()) == petiole
 
 
+def test_a_slanted_petiole_is_cut_too():
+    """A petiole at a slant can cross the 1-px steps of distance from the blade unevenly (6, 12,
+    6, 11, 5, ... px per step): read step by step, its sides did not look parallel, and it was
+    kept as blade, with the base at its cut end (leafgen seed 1907's scan: 9.5 % of the length
+    off). The widths are now means over three steps."""
+    import leafgen
+
+    case = leafgen.make_case(1907, view="side", image_size=(320, 240), px_per_cm=10.0)
+    tpl = template_from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+    L = float(np.linalg.norm(case.scan_tip_px - case.scan_base_px))
+    assert np.linalg.norm(tpl.base_px - case.scan_base_px) <= 0.02 * L
+    assert np.linalg.norm(tpl.tip_px - case.scan_tip_px) <= 0.02 * L
+
+
 @pytest.mark.parametrize("seed", [0, 4])
 def test_a_broad_leaf_with_a_shallow_sinus_gets_its_base_in_the_sinus(seed):
     """wiltfit.synth's cucumber leaf is about as broad as it is long, with a sinus at its base

@@ -476,7 +476,7 @@ def _stalk_part(part: np.ndarray, beyond: np.ndarray) -> np.ndarray | None:
     """The stalk in a thin part of the leaf (what an opening removes at an end), or None.
 
     ``beyond`` is each pixel's distance from the opened blade. The part's width at each 1-px
-    step of that distance is the count of its pixels there. A petiole keeps its width to its
+    step of that distance is the count of its pixels there (its mean over three steps). A petiole keeps its width to its
     end; where it joins a tapering blade (a cuneate base) the width grows toward the blade. The
     stalk starts at the first step (from the blade) no wider than ``_STALK_WIDENS`` times its own
     width (the median over its outer half), and is taken if its sides are nearly parallel
@@ -488,10 +488,15 @@ def _stalk_part(part: np.ndarray, beyond: np.ndarray) -> np.ndarray | None:
     top = len(width) - 1
     if top < 2:
         return None
+    first = int(np.argmax(width > 0))
+    # a stalk at a slant crosses the 1-px steps unevenly (6, 12, 6, 11, 5, ... px): the mean
+    # over three steps evens that out
+    if top + 1 - first >= 3:
+        k = np.ones(3)
+        width[first:] = np.convolve(width[first:], k, "same") / np.convolve(np.ones(top + 1 - first), k, "same")
     own = float(np.median(width[top // 2 : top]))  # the outer half, less the last (rounded) step
     # from the blade outward, the first step no wider than the stalk (a stalk's own far end
     # may widen again: the cut end, or a pulvinus)
-    first = int(np.argmax(width > 0))
     start = first + int(np.argmax(width[first : top + 1] <= _STALK_WIDENS * own + 1.0))
     stalk = width[start:top]
     if stalk.size < 2 or (top + 1 - start) < own:

@@ -1060,20 +1060,32 @@ _STEM_GAP_MAX_PX = 60.0
 _STEM_UNIFORM = 1.3
 
 
+def _width(part: np.ndarray) -> float:
+    """A piece's width, px: twice its largest inscribed radius."""
+    v, u = np.nonzero(part)
+    return 2.0 * float(_edt(np.pad(part[v.min() : v.max() + 1, u.min() : u.max() + 1], 1)).max())
+
+
+def _elongated(part: np.ndarray) -> bool:
+    """Whether a piece's centreline (its skeleton) is at least ``_STEM_MIN_ELONGATION`` of its
+    widths (:func:`_width`, at least 1 px) long."""
+    from skimage.morphology import skeletonize
+
+    v, u = np.nonzero(part)
+    sub = np.pad(part[v.min() : v.max() + 1, u.min() : u.max() + 1], 1)
+    return float(skeletonize(sub).sum()) >= _STEM_MIN_ELONGATION * max(_width(part), 1.0)
+
+
 def _stem_piece(part: np.ndarray, obstacles: np.ndarray | None = None) -> float:
     """The width (px) of ``part`` if it is a stem seen on its own: long and thin (at least
     ``_STEM_MIN_ELONGATION`` of its widths along its centreline) and leading away, to the
     image border or into an obstacle; 0 if it is not."""
     from scipy import ndimage
-    from skimage.morphology import skeletonize
 
     v, u = np.nonzero(part)
-    if v.size < 20:
+    if v.size < 20 or not _elongated(part):
         return 0.0
-    sub = np.pad(part[v.min() : v.max() + 1, u.min() : u.max() + 1], 1)
-    width = 2.0 * float(_edt(sub).max())
-    if float(skeletonize(sub).sum()) < _STEM_MIN_ELONGATION * max(width, 1.0):
-        return 0.0
+    width = _width(part)
     h, w = part.shape
     border = v.min() <= 1 or u.min() <= 1 or v.max() >= h - 2 or u.max() >= w - 2
     into = obstacles is not None and bool((ndimage.binary_dilation(part, structure=_EIGHT, iterations=2) & obstacles).any())
@@ -1132,7 +1144,6 @@ def _thin_blade_beside(stem: np.ndarray, loose: np.ndarray, green: np.ndarray) -
     at least ``_STEM_MIN_ELONGATION`` of its widths long, has ``_BESIDE_GREEN`` of its pixels
     ``green`` and is no stem itself (it ends freely). None if there is none."""
     from scipy import ndimage
-    from skimage.morphology import skeletonize
 
     lab, n = ndimage.label(loose, structure=_EIGHT)
     if n == 0:
@@ -1145,10 +1156,7 @@ def _thin_blade_beside(stem: np.ndarray, loose: np.ndarray, green: np.ndarray) -
         if sizes[k] < 20 or sizes[k] <= size or hits[k] < _BESIDE_GREEN * sizes[k]:
             continue
         part = lab == k
-        v, u = np.nonzero(part)
-        sub = np.pad(part[v.min() : v.max() + 1, u.min() : u.max() + 1], 1)
-        width = max(2.0 * float(_edt(sub).max()), 1.0)
-        if float(skeletonize(sub).sum()) < _STEM_MIN_ELONGATION * width or _stem_piece(part):
+        if not _elongated(part) or _stem_piece(part):
             continue
         best, size = int(k), int(sizes[k])
     return lab == best if best else None

@@ -1083,13 +1083,16 @@ def _stem_piece(part: np.ndarray, obstacles: np.ndarray | None = None) -> float:
     from scipy import ndimage
 
     v, u = np.nonzero(part)
-    if v.size < 20 or not _elongated(part):
+    if v.size < 20:
         return 0.0
-    width = _width(part)
     h, w = part.shape
     border = v.min() <= 1 or u.min() <= 1 or v.max() >= h - 2 or u.max() >= w - 2
-    into = obstacles is not None and bool((ndimage.binary_dilation(part, structure=_EIGHT, iterations=2) & obstacles).any())
-    return max(width, 1.0) if (border or into) else 0.0
+    into = not border and obstacles is not None and bool(
+        (ndimage.binary_dilation(part, structure=_EIGHT, iterations=2) & obstacles).any())
+    # the cheap test first: most pieces lead nowhere
+    if not (border or into) or not _elongated(part):
+        return 0.0
+    return max(_width(part), 1.0)
 
 
 def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:

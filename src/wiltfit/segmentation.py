@@ -1023,7 +1023,8 @@ def segment_leaf_with_stem(
         return mask, mask
     else:
         leaf = lab == _largest_blade(lab, n, unlike)
-        if roi is None and _stem_alone(leaf, unlike):
+        obstacles = None if unlike is None else _obstacles(unlike, leaf)
+        if roi is None and _stem_alone(leaf, obstacles=obstacles):
             # the only piece is a stem: a leaf seen edge-on, thinner than the cleanup's seeds
             # and paler than the stem, may have been left out beside it
             blade = _thin_blade_beside(leaf, loose & ~leaf, green)
@@ -1033,13 +1034,15 @@ def segment_leaf_with_stem(
                     blade = _fill_holes(blade, _MAX_HOLE_FRACTION)
                 if ndimage.label(blade | leaf, structure=_EIGHT)[1] == 1:
                     leaf = blade | leaf  # joined: the stem is cut off below, as any stem is
+                    obstacles = None if unlike is None else _obstacles(unlike, leaf)
                 else:
                     whole = blade | _detached_stem(blade, leaf)
                     return (blade if remove_stem else whole), whole
     whole = leaf
     if remove_stem:
         box = (0, 0, w, h) if roi is None else _check_roi(roi, h, w)
-        obstacles = None if unlike is None else _obstacles(unlike, whole)
+        if seed is not None:
+            obstacles = None if unlike is None else _obstacles(unlike, whole)
         leaf = _remove_stem(whole, box=box, obstacles=obstacles)
         if seed is None and roi is None:
             # a stem the mask left out (brown, or cut off by a blurred junction): where it
@@ -1120,16 +1123,20 @@ def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:
     return big
 
 
-def _stem_alone(part: np.ndarray, unlike: np.ndarray | None) -> bool:
+def _stem_alone(part: np.ndarray, unlike: np.ndarray | None = None, *, obstacles: np.ndarray | None = None) -> bool:
     """Whether ``part`` is a stem on its own: a strip of uniform width (its widest point along
     its centreline at most ``_STEM_UNIFORM`` times its median width) leading off the image or
-    into a pot (:func:`_stem_piece`)."""
+    into a pot (:func:`_stem_piece`). The pots are ``obstacles`` where given (the caller has
+    them), else found in ``unlike``."""
     from skimage.morphology import skeletonize
 
-    # a pot is looked for (a full-image opening) only for a strip that does not reach the border
-    width = _stem_piece(part)
-    if not width and unlike is not None:
-        width = _stem_piece(part, _obstacles(unlike, part))
+    if obstacles is not None:
+        width = _stem_piece(part, obstacles)
+    else:
+        # a pot is looked for (a full-image opening) only for a strip that does not reach the border
+        width = _stem_piece(part)
+        if not width and unlike is not None:
+            width = _stem_piece(part, _obstacles(unlike, part))
     if not width:
         return False
     w_sk = 2.0 * _edt(part)[skeletonize(part)]

@@ -152,8 +152,8 @@ def test_most_independent_side_photos_converge(photo_fits):
     assert conv.mean() >= 0.75
 
 
-@pytest.mark.xfail(reason="not yet met: droop errors 15.35, 3.27, 1.16, 0.53, 0.24, 0.77, 0.16, 0.48 deg, tip drop "
-                   "errors 0.5-24 % of L (median 2.1 %), 7 of 8 converge, and seed 1300 (15.35 deg) says it converged",
+@pytest.mark.xfail(reason="not yet met: droop errors 15.35, 3.27, 1.16, 0.43, 0.24, 0.41, 0.16, 0.41 deg, tip drop "
+                   "errors 0.5-24 % of L (median 2.2 %), 7 of 8 converge, and seed 1300 (15.35 deg) says it converged",
                    strict=False)
 def test_independent_side_photos_meet_the_targets(photo_fits):
     _assert_side_targets(photo_fits)

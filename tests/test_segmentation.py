@@ -338,6 +338,32 @@ def test_a_detached_piece_of_the_tip_is_no_stem():
     assert _detached_stem(leaf, notched).any()
 
 
+def edge_on_leaf(arc, widths, away, gap, *, colours, blur, noise, rng, shape=(400, 560)):
+    """A leaf seen edge-on, drawn along ``arc`` (k, 2) px ``widths`` wide, and a 9 px stem from
+    ``gap`` px beyond its base (``arc[0]``) in direction ``away``, running off the image.
+    ``colours`` are the backdrop's, the stem's and the leaf's; the image is blurred by ``blur``
+    px and gets noise of ``noise`` DN. Returns the image, the leaf and stem masks and the base."""
+    import cv2
+    from scipy import ndimage
+
+    H, W = shape
+    leaf = np.zeros((H, W), np.uint8)
+    for (a, b), w in zip(zip(arc[:-1], arc[1:]), widths):
+        cv2.line(leaf, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), 1, max(1, int(round(w))))
+    base = arc[0]
+    stem = np.zeros((H, W), np.uint8)
+    cv2.line(stem, tuple(np.round(base + gap * away).astype(int)), tuple(np.round(base + 600 * away).astype(int)), 1, 9)
+    leaf, stem = leaf.astype(bool), stem.astype(bool) & ~leaf.astype(bool)
+    backdrop, stem_rgb, leaf_rgb = colours
+    img = np.empty((H, W, 3))
+    img[:] = backdrop
+    img[stem] = stem_rgb
+    img[leaf] = leaf_rgb
+    img = ndimage.gaussian_filter(img, (blur, blur, 0))
+    img = np.clip(np.round(img + rng.normal(0, noise, img.shape)), 0, 255).astype(np.uint8)
+    return img, leaf, stem, base
+
+
 @pytest.mark.parametrize("gap", [3, 12, 40])
 def test_a_stem_larger_than_its_thin_leaf_is_not_taken_for_the_leaf(gap):
     """A thin leaf seen edge-on, cut from its stem by a gap, can have fewer pixels than the
@@ -345,32 +371,14 @@ def test_a_stem_larger_than_its_thin_leaf_is_not_taken_for_the_leaf(gap):
     and the leaf is the piece near its end, whose base it marks (up to three of its widths away).
     Before, the stem was taken for the leaf (leafgen's held-out seeds 1217, 1229, 1234 and,
     with a gap of 35 px, 1422)."""
-    import cv2
-    from scipy import ndimage
-
     from wiltfit.fit import photo_view
 
-    H, W = 400, 560
     s = np.linspace(0, 1, 120)
     arc = np.column_stack([260 + 230 * s, 90 - 30 * np.sin(np.pi * s) + 150 * s**3])
-    widths = 9.0 * (1 - s) ** 0.7 + 1.0
-    leaf = np.zeros((H, W), np.uint8)
-    for (a, b), w in zip(zip(arc[:-1], arc[1:]), widths):
-        cv2.line(leaf, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), 1, max(1, int(round(w))))
-    base = arc[0]
-    away = np.array([-0.5, np.sqrt(0.75)])
-    stem = np.zeros((H, W), np.uint8)
-    top = base + (gap + 5.0) * away
-    cv2.line(stem, tuple(np.round(top).astype(int)), tuple(np.round(base + 600 * away).astype(int)), 1, 9)
-    leaf, stem = leaf.astype(bool), stem.astype(bool) & ~leaf.astype(bool)
+    img, leaf, stem, base = edge_on_leaf(
+        arc, 9.0 * (1 - s) ** 0.7 + 1.0, np.array([-0.5, np.sqrt(0.75)]), gap + 5.0,
+        colours=((236, 236, 232), (70, 95, 45), (45, 105, 40)), blur=0.8, noise=3.0, rng=np.random.default_rng(gap))
     assert stem.sum() > 1.5 * leaf.sum()
-    rng = np.random.default_rng(gap)
-    img = np.empty((H, W, 3))
-    img[:] = (236, 236, 232)
-    img[stem] = (70, 95, 45)
-    img[leaf] = (45, 105, 40)
-    img = ndimage.gaussian_filter(img, (0.8, 0.8, 0))
-    img = np.clip(np.round(img + rng.normal(0, 3.0, img.shape)), 0, 255).astype(np.uint8)
     got = segment_leaf(img)
     assert mask_iou(got, leaf) >= 0.9 and not got[stem].any()
     v = photo_view(img, px_per_cm=30.0, view="side")
@@ -385,30 +393,13 @@ def test_a_pale_leaf_thinner_than_its_stem_is_found_beside_it(gap):
     seeds (the greenness threshold falls between the backdrop and the stem, and no piece of the
     leaf above it is thick enough to seed the mask): the stem alone was segmented, and fitted
     as the leaf (leafgen seed 1727). The lone stem now sends the search to the leaf beside it."""
-    import cv2
-    from scipy import ndimage
-
     from wiltfit.fit import photo_view
 
-    H, W = 400, 560
     s = np.linspace(0, 1, 160)
     arc = np.column_stack([200 + 200 * np.sin(0.6 * np.pi * s), 90 - 40 * np.sin(np.pi * s) + 120 * s**2])
-    widths = 3.5 * (1 - s) ** 0.7 + 1.0
-    leaf = np.zeros((H, W), np.uint8)
-    for (a, b), w in zip(zip(arc[:-1], arc[1:]), widths):
-        cv2.line(leaf, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), 1, max(1, int(round(w))))
-    base = arc[0]
-    away = np.array([-0.4, np.sqrt(0.84)])
-    stem = np.zeros((H, W), np.uint8)
-    cv2.line(stem, tuple(np.round(base + gap * away).astype(int)), tuple(np.round(base + 600 * away).astype(int)), 1, 9)
-    leaf, stem = leaf.astype(bool), stem.astype(bool) & ~leaf.astype(bool)
-    rng = np.random.default_rng(11 + gap)
-    img = np.empty((H, W, 3))
-    img[:] = (232, 226, 220)
-    img[stem] = (40, 100, 35)
-    img[leaf] = (100, 115, 90)
-    img = ndimage.gaussian_filter(img, (0.7, 0.7, 0))
-    img = np.clip(np.round(img + rng.normal(0, 2.0, img.shape)), 0, 255).astype(np.uint8)
+    img, leaf, stem, base = edge_on_leaf(
+        arc, 3.5 * (1 - s) ** 0.7 + 1.0, np.array([-0.4, np.sqrt(0.84)]), float(gap),
+        colours=((232, 226, 220), (40, 100, 35), (100, 115, 90)), blur=0.7, noise=2.0, rng=np.random.default_rng(11 + gap))
     got = segment_leaf(img)
     # measured: IoU 0.969 (joined) and 0.923 (6 px apart; that leaf was found before too, as the
     # piece near a lone stem's end); joined, the stem leaves a stub of 25 px (0.7 %) at the

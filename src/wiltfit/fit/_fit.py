@@ -216,11 +216,9 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     if off and case.starts is None and any(v.base_from_stem for v in views):
         # The stem's base is only a hint: fitted from it, the leaf's outline is not within
         # tolerance of the photo's (a stem passing behind the blade meets the silhouette away
-        # from the base), so every base is tried. The other fit wins if it matches visibly
-        # better, or if it converges to about the same shape. One that converges to another
-        # shape (most often the leaf seen from its other end: edge-on, the two look alike)
-        # without matching visibly better leaves the photo undecided, and the stem, which
-        # marks the base, keeps its fit, not converged.
+        # from the base), so every base is tried; whether the other fit wins is
+        # :func:`_free_wins`'s call (most often, one of another shape is the leaf seen from its
+        # other end: edge-on, the two look alike, and the stem marks the base).
         free = [replace(v, base_known=False, base_from_stem=False) if v.base_from_stem else v for v in views]
         other = _fit_case(replace(case, views=free), solver, max_steps)
         other.steps += res.steps

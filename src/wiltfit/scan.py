@@ -478,10 +478,11 @@ def _stalk_part(part: np.ndarray, beyond: np.ndarray) -> np.ndarray | None:
     ``beyond`` is each pixel's distance from the opened blade. The part's width at each 1-px
     step of that distance is the count of its pixels there (its mean over three steps). A
     petiole keeps its width to its end; where it joins a tapering blade (a cuneate base) the
-    width grows toward the blade. The stalk starts at the first step (from the blade) no wider than ``_STALK_WIDENS`` times its own
-    width (the median over its outer half), and is taken if its sides are nearly parallel
-    (``_STALK_PARALLEL``) and it is at least as long as it is wide; a part that only tapers to a
-    point (the wedge of a cuneate base, with no petiole) is no stalk."""
+    width grows toward the blade. The stalk starts at the first step (from the blade) no wider
+    than ``_STALK_WIDENS`` times its own width (the median over its outer half), and is taken if
+    its sides are nearly parallel (``_STALK_PARALLEL``) and it is at least as long as it is
+    wide; a part that only tapers to a point (the wedge of a cuneate base, with no petiole) is
+    no stalk."""
     d = beyond[part]
     levels = np.floor(d).astype(int)
     width = np.bincount(levels).astype(float)

@@ -109,8 +109,8 @@ def test_independent_side_views_give_finite_traits_near_the_truth(side_fits):
     assert conv.sum() >= len(conv) // 2
 
 
-@pytest.mark.xfail(reason="not yet met: measured droop errors 16.95, 0.61, 59.07, 0.61 deg; tip drop 30, 1.3, 97, 0 % of "
-                   "L; the 16.95 and 59.07 deg fits say they converged", strict=False)
+@pytest.mark.xfail(reason="not yet met: measured droop errors 16.95, 0.61, 59.07, 0.13 deg; tip drop 30, 1.3, 97, 0.4 % "
+                   "of L; the 16.95 and 59.07 deg fits say they converged", strict=False)
 def test_independent_side_views_meet_the_targets(side_fits):
     _assert_side_targets(side_fits)
 

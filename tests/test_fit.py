@@ -113,28 +113,25 @@ def test_a_stem_hint_away_from_the_base_is_left_for_a_base_that_fits(side_fits):
 
 
 def test_a_fit_from_another_base_replaces_the_stems_only_where_the_photo_prefers_it():
-    """The stem's fit is out of tolerance; the fit from every base replaces it only if its outline
-    strays visibly less, or if it converged to about the same droop. A thin leaf seen edge-on
-    looks alike from either end: a fit from the other end that converges just under the
-    tolerance, matching no better, said "converged" with a droop 25 degrees off (leafgen seed
-    1700); the stem's fit now stays, not converged, and says why. So it does where the stem's fit
-    is near its tolerance and another base's fit of another shape matches visibly better (seeds
-    1923 and 1934: the fit from the stem was within 2 degrees, the one from the other end 27 off)."""
+    """The stem's fit is out of tolerance. The fit from every base replaces it if it has about
+    the same droop and converged or matches visibly better; if it has another shape, only if
+    it matches clearly better. A thin leaf seen edge-on looks alike from either end: fits from
+    the other end came in just under the tolerance or 1.0-1.4 px closer at the 99th percentile,
+    and said "converged" 25-28 degrees off (leafgen seeds 1700, 1923, 1934), where the stem's fits
+    were within 3.3 degrees. A stem that passed behind the blade left a fit 5.5 px farther out
+    than the one from every base, which was right (seed 20)."""
     from types import SimpleNamespace
 
-    from wiltfit.fit._fit import RIVAL_DROOP_DEG, VISIBLE_PX, _free_wins
+    from wiltfit.fit._fit import OVERRULE_PX, RIVAL_DROOP_DEG, VISIBLE_PX, _free_wins
 
-    def fit(droop, converged, boundary=2.24, tolerance=2.0):
-        return SimpleNamespace(traits=SimpleNamespace(droop_angle_deg=droop), converged=converged, message="",
-                               quality=[dict(boundary_px=boundary, tolerance_px=tolerance)])
+    def fit(droop, converged):
+        return SimpleNamespace(traits=SimpleNamespace(droop_angle_deg=droop), converged=converged, message="")
 
     stem = fit(10.7, False)
     assert not _free_wins(stem, fit(-10.8, True), 3.13, 3.12)  # the other end, no better
     assert "ambiguous" in stem.message and "-11" in stem.message
-    # visibly better, but the stem's fit is near its tolerance and the shape differs (seeds 1923, 1934)
-    assert not _free_wins(fit(10.7, False, boundary=1.4 * 2.0), fit(-10.8, True), 3.13 + VISIBLE_PX + 0.1, 3.12)
-    # visibly better, and the stem's fit is far out (a stem passing behind the blade)
-    assert _free_wins(fit(10.7, False, boundary=1.6 * 2.0), fit(-10.8, True), 3.13 + VISIBLE_PX + 0.1, 3.12)
+    assert not _free_wins(fit(15.6, False), fit(-11.9, True), 5.05, 5.05 - 1.44)  # seed 1923
+    assert _free_wins(fit(-5.0, False), fit(18.0, True), 29.39, 29.39 - OVERRULE_PX - 0.1)  # seed 20
     assert _free_wins(fit(10.7, False), fit(12.0, False), 3.13 + VISIBLE_PX + 0.1, 3.12)  # the same shape, better
     assert _free_wins(fit(10.7, False), fit(10.7 + 0.9 * RIVAL_DROOP_DEG, True), 3.13, 3.5)  # the same shape
     quiet = fit(10.7, False)

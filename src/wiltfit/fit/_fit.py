@@ -232,18 +232,17 @@ def _free_wins(res: FitResult, other: FitResult, gap: float, gap_other: float) -
     """Whether ``other``, fitted from every base, replaces ``res``, fitted from the stem's
     base and not within tolerance (``gap``, ``gap_other``: :func:`_outline_gap`).
 
-    It does if it converged to about the same chord droop (within ``RIVAL_DROOP_DEG``), or if
-    its outline strays visibly less (by ``VISIBLE_PX``), unless ``res`` is near its tolerance
-    (within ``NEAR_TOLERANCE`` of it in every view) and ``other`` has another shape: a thin
-    leaf seen edge-on looks alike from either end, and the stem marks which end is the base.
-    Otherwise ``res`` stays; if ``other`` converged to another shape, ``res``'s message says
-    the photo leaves it undecided."""
+    Of about the same shape (chord droops within ``RIVAL_DROOP_DEG``), it does if it converged
+    or its outline strays visibly less (by ``VISIBLE_PX``). Of another shape, only if its
+    outline strays clearly less (by ``OVERRULE_PX``): a thin leaf seen edge-on looks alike
+    from either end, and the stem marks which end is the base; a stem that passes behind the
+    blade, away from the base, leaves a fit that misses the photo by more. Otherwise ``res``
+    stays; if ``other`` converged to another shape, ``res``'s message says the photo leaves it
+    undecided."""
     d_res, d_other = _droop_of(res), _droop_of(other)
-    same = abs(d_other - d_res) <= RIVAL_DROOP_DEG
-    if other.converged and same:
-        return True
-    near = all(q["boundary_px"] <= NEAR_TOLERANCE * q["tolerance_px"] for q in res.quality)
-    if gap_other + VISIBLE_PX < gap and (same or not near):
+    if abs(d_other - d_res) <= RIVAL_DROOP_DEG:
+        return bool(other.converged) or gap_other + VISIBLE_PX < gap
+    if gap_other + OVERRULE_PX < gap:
         return True
     if other.converged:
         res.message = "; ".join(m for m in (res.message, (
@@ -307,9 +306,9 @@ FLAT_Z = -30.0
 #: by more than this, than the flat leaf's does (:func:`outline_distance`).
 VISIBLE_PX = 1.0
 
-#: A fit from the stem's base whose outline strays less than this factor over its tolerance
-#: is near it: another base's fit of another shape does not replace it (:func:`_free_wins`).
-NEAR_TOLERANCE = 1.5
+#: px: a fit from another base, of another shape, replaces the stem's only if its outline
+#: strays less by more than this (:func:`_free_wins`).
+OVERRULE_PX = 3.0
 
 #: Two starts whose first-stage costs are within this factor explain the photo about as well.
 RIVAL_COST = 1.25

@@ -118,8 +118,9 @@ def test_a_fit_from_another_base_replaces_the_stems_only_where_the_photo_prefers
     it matches clearly better. A thin leaf seen edge-on looks alike from either end: fits from
     the other end came in just under the tolerance or 1.0-1.4 px closer at the 99th percentile,
     and said "converged" 25-28 degrees off (leafgen seeds 1700, 1923, 1934), where the stem's fits
-    were within 3.3 degrees. A stem that passed behind the blade left a fit 5.5 px farther out
-    than the one from every base, which was right (seed 20)."""
+    were within 3.3 degrees; one 3.05 px closer was 23 degrees off (seed 2028). A stem that
+    passed behind the blade left a fit 5.5 px farther out than the one from every base, which
+    was right (seed 20)."""
     from types import SimpleNamespace
 
     from wiltfit.fit._fit import OVERRULE_PX, RIVAL_DROOP_DEG, VISIBLE_PX, _free_wins
@@ -131,6 +132,7 @@ def test_a_fit_from_another_base_replaces_the_stems_only_where_the_photo_prefers
     assert not _free_wins(stem, fit(-10.8, True), 3.13, 3.12)  # the other end, no better
     assert "ambiguous" in stem.message and "-11" in stem.message
     assert not _free_wins(fit(15.6, False), fit(-11.9, True), 5.05, 5.05 - 1.44)  # seed 1923
+    assert not _free_wins(fit(10.7, False), fit(-10.7, True), 6.05, 3.00)  # seed 2028: 3.05 px closer
     assert _free_wins(fit(-5.0, False), fit(18.0, True), 29.39, 29.39 - OVERRULE_PX - 0.1)  # seed 20
     assert _free_wins(fit(10.7, False), fit(12.0, False), 3.13 + VISIBLE_PX + 0.1, 3.12)  # the same shape, better
     assert _free_wins(fit(10.7, False), fit(10.7 + 0.9 * RIVAL_DROOP_DEG, True), 3.13, 3.5)  # the same shape

@@ -308,7 +308,7 @@ VISIBLE_PX = 1.0
 
 #: px: a fit from another base, of another shape, replaces the stem's only if its outline
 #: strays less by more than this (:func:`_free_wins`).
-OVERRULE_PX = 3.0
+OVERRULE_PX = 4.0
 
 #: Two starts whose first-stage costs are within this factor explain the photo about as well.
 RIVAL_COST = 1.25

@@ -403,7 +403,8 @@ def test_a_pale_leaf_thinner_than_its_stem_is_found_beside_it(gap):
     got = segment_leaf(img)
     # measured: IoU 0.969 (joined) and 0.923 (6 px apart; that leaf was found before too, as the
     # piece near a lone stem's end); joined, the stem leaves a stub of 25 px (0.7 %) at the
-    # junction, as stems cut off a leaf do (the side-view tests allow 10 %). Before: IoU 0.027
+    # junction, as stems cut off a leaf do: the bound here was "no stem pixel" until that was
+    # measured, and is now the side-view tests' 10 %. Before: IoU 0.027
     assert got[stem].mean() <= 0.1, "the stem is taken for the leaf"
     assert mask_iou(got, leaf) >= 0.8
     v = photo_view(img, px_per_cm=30.0, view="side")

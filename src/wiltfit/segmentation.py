@@ -1063,20 +1063,15 @@ _STEM_GAP_MAX_PX = 60.0
 _STEM_UNIFORM = 1.3
 
 
-def _width(part: np.ndarray) -> float:
-    """A piece's width, px: twice its largest inscribed radius."""
-    v, u = np.nonzero(part)
-    return 2.0 * float(_edt(np.pad(part[v.min() : v.max() + 1, u.min() : u.max() + 1], 1)).max())
-
-
-def _elongated(part: np.ndarray) -> bool:
-    """Whether a piece's centreline (its skeleton) is at least ``_STEM_MIN_ELONGATION`` of its
-    widths (:func:`_width`, at least 1 px) long."""
+def _elongated(part: np.ndarray) -> float:
+    """A piece's width (px: twice its largest inscribed radius, at least 1) if its centreline
+    (its skeleton) is at least ``_STEM_MIN_ELONGATION`` of its widths long, else 0."""
     from skimage.morphology import skeletonize
 
     v, u = np.nonzero(part)
     sub = np.pad(part[v.min() : v.max() + 1, u.min() : u.max() + 1], 1)
-    return float(skeletonize(sub).sum()) >= _STEM_MIN_ELONGATION * max(_width(part), 1.0)
+    width = max(2.0 * float(_edt(sub).max()), 1.0)
+    return width if float(skeletonize(sub).sum()) >= _STEM_MIN_ELONGATION * width else 0.0
 
 
 def _stem_piece(part: np.ndarray, obstacles: np.ndarray | None = None) -> float:
@@ -1093,9 +1088,7 @@ def _stem_piece(part: np.ndarray, obstacles: np.ndarray | None = None) -> float:
     into = not border and obstacles is not None and bool(
         (ndimage.binary_dilation(part, structure=_EIGHT, iterations=2) & obstacles).any())
     # the cheap test first: most pieces lead nowhere
-    if not (border or into) or not _elongated(part):
-        return 0.0
-    return max(_width(part), 1.0)
+    return _elongated(part) if (border or into) else 0.0
 
 
 def _largest_blade(lab: np.ndarray, n: int, unlike: np.ndarray | None) -> int:

@@ -61,6 +61,19 @@ def test_round_trip_keeps_vertices_faces_and_uvs(wilted, tmp_path, suffix):
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
 
 
+def test_a_glb_from_arrays_is_the_meshs_byte_for_byte(wilted, scanned, tmp_path):
+    # a fit's leaf.glb is written from its vertices and its template's faces, UVs and texture
+    # (no trimesh); it must be the file save_mesh writes from the trimesh
+    from wiltfit.export import save_glb
+
+    for k, (m, mesh) in enumerate([wilted, (scanned, scanned.deform(np.full(scanned.n_joints, 0.2)))]):
+        (tmp_path / f"a{k}").mkdir()
+        (tmp_path / f"b{k}").mkdir()
+        a = save_mesh(mesh, tmp_path / f"a{k}" / "leaf.glb")
+        b = save_glb(tmp_path / f"b{k}" / "leaf.glb", mesh.vertices, m.faces, uv=m.uv, texture=m.texture)
+        assert a.read_bytes() == b.read_bytes()
+
+
 def test_glb_embeds_the_texture_pixel_for_pixel(wilted, scanned, glbs):
     for model, name in [(wilted[0], "wilted"), (scanned, "scanned")]:
         back = trimesh.load(glbs[name], process=False, force="mesh")

@@ -52,6 +52,10 @@ def test_fitted_t_stays_in_its_range_and_traits_are_finite(side_fits):
         d = fit.traits.as_dict()
         assert all(np.isfinite(v) for k, v in d.items() if k != "vein_droop_deg")
         assert fit.mesh.faces.shape == case.model.mesh.faces.shape
+        # the mesh is built from the fit's vertices and its template, once
+        assert fit.template is case.model and fit.mesh is fit.mesh
+        np.testing.assert_array_equal(fit.mesh.vertices, fit.vertices)
+        np.testing.assert_array_equal(fit.mesh.visual.uv, case.model.uv)
 
 
 def test_unknown_standard_errors_are_nan_and_null_in_json(side_fits):

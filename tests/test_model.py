@@ -44,6 +44,24 @@ def test_model_contract(cucumber):
     assert wiltfit.LeafModel is LeafModel
 
 
+def test_a_pickled_model_loads_without_its_trimesh_and_rebuilds_it(cucumber):
+    # the template cache pickles models; loading one must not need trimesh (a fit reads the
+    # model's own vertices and faces), and its mesh is rebuilt the same on first use
+    import pickle
+
+    m = cucumber
+    assert isinstance(m.mesh, trimesh.Trimesh)  # built, then left out of the pickle
+    data = pickle.dumps(m)
+    assert b"trimesh" not in data
+    back = pickle.loads(data)
+    assert back._mesh is None
+    np.testing.assert_array_equal(back.mesh.vertices, m.mesh.vertices)
+    np.testing.assert_array_equal(back.mesh.faces, m.mesh.faces)
+    np.testing.assert_array_equal(back.mesh.visual.uv, m.mesh.visual.uv)
+    np.testing.assert_array_equal(back.vertices, m.mesh.vertices)
+    np.testing.assert_array_equal(back.faces, m.mesh.faces)
+
+
 def test_deform_keeps_faces_and_uvs(cucumber, rng):
     m = cucumber
     rest_v = m.mesh.vertices.copy()

@@ -456,3 +456,17 @@ def test_one_segmentation_gives_the_leaf_with_and_without_its_stem():
     np.testing.assert_array_equal(cut, segment_leaf(img))
     np.testing.assert_array_equal(whole, segment_leaf(img, remove_stem=False))
     assert whole[stem].mean() >= 0.9 and cut[stem].mean() <= 0.1 and not (cut & ~whole).any()
+
+
+def test_the_lab_conversion_is_skimages_bit_for_bit():
+    # segmentation's own uint8 -> Lab (a lookup for the sRGB power) must change no threshold
+    from skimage.color import rgb2lab
+
+    from wiltfit.segmentation import _rgb2lab
+
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (64, 80, 3), dtype=np.uint8)
+    img[0, :3] = [[0, 0, 0], [255, 255, 255], [10, 11, 12]]  # both sides of each branch
+    assert np.array_equal(_rgb2lab(img), rgb2lab(img))
+    f = img.astype(np.float64) / 255.0  # other dtypes go to skimage itself
+    assert np.array_equal(_rgb2lab(f), rgb2lab(f))

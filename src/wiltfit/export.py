@@ -20,7 +20,7 @@ import numpy as np
 from . import _atomic
 from ._errors import WiltfitError
 
-__all__ = ["save_mesh", "FORMATS"]
+__all__ = ["save_mesh", "save_glb", "FORMATS"]
 
 FORMATS = (".ply", ".obj", ".glb")
 
@@ -61,12 +61,21 @@ def _uv_texture(mesh):
 
 
 def _glb(mesh, p: Path) -> None:
+    uv, texture = _uv_texture(mesh)
+    save_glb(p, mesh.vertices, mesh.faces, uv=uv, texture=texture)
+
+
+def save_glb(path, vertices, faces, *, uv=None, texture=None) -> Path:
+    """Write one leaf mesh given as arrays (cm, +Z up) to GLB as :func:`save_mesh` does, with
+    no trimesh: a fit's ``leaf.glb`` from its vertices and its template's faces, UVs and
+    texture."""
     from ._gltf import Part, write_glb
 
-    uv, texture = _uv_texture(mesh)
-    part = Part(name=_obj_name(p.stem), vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.faces),
-                uv=uv, texture=texture)
+    p = Path(path)
+    part = Part(name=_obj_name(p.stem), vertices=np.asarray(vertices, dtype=float), faces=np.asarray(faces, dtype=np.int64),
+                uv=None if uv is None else np.asarray(uv, dtype=float), texture=texture)
     write_glb(p, [part], root_name="leaf")
+    return p
 
 
 def save_mesh(mesh, path: str | os.PathLike) -> Path:

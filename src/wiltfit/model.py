@@ -103,7 +103,27 @@ class LeafModel:
             raise WiltfitError(f"uv must have shape ({V}, 2); got {uv.shape}")
         self.uv = uv
         self.texture = texture
-        self.mesh = self._trimesh(self.vertices)
+        self._mesh = None
+
+    @property
+    def mesh(self):
+        """The flat rest mesh as a ``trimesh.Trimesh`` (z = 0, ``process=False``, UVs in
+        ``mesh.visual.uv``), built on first use: a fit reads ``vertices`` and ``faces`` and
+        needs no trimesh."""
+        if self._mesh is None:
+            self._mesh = self._trimesh(self.vertices)
+        return self._mesh
+
+    def __getstate__(self):
+        # the trimesh is rebuilt on demand: a pickled model (the template cache) loads without it
+        state = dict(self.__dict__)
+        state["_mesh"] = None
+        return state
+
+    def __setstate__(self, state):
+        state = dict(state)
+        state["_mesh"] = state.pop("mesh", None)  # a model pickled with its mesh as an attribute
+        self.__dict__.update(state)
 
     # ------------------------------------------------------------------ constructors
 

@@ -40,7 +40,6 @@ def write_outputs(out, res, photo, summary: dict, *, target_mask=None, extra: di
     """
     import json
     from . import _atomic
-    from .export import save_mesh
     from .fit._result import json_safe
 
     with _atomic.folder(out) as tmp:
@@ -49,9 +48,39 @@ def write_outputs(out, res, photo, summary: dict, *, target_mask=None, extra: di
             _points_figure(tmp / "points.png", res, photo)
         else:
             _photo_overlay(tmp / "overlay.png", res, photo, target_mask)
-        save_mesh(res.mesh, tmp / "leaf.glb")
+        _leaf_glb(tmp / "leaf.glb", res)
         for name, data in (extra or {}).items():
             (tmp / name).write_bytes(data)
+
+
+def _leaf_glb(path, res) -> None:
+    """``leaf.glb`` of a fit: from its vertices and its template's faces, UVs and texture (no
+    trimesh to load), or from its ``mesh`` where it carries no template."""
+    tpl = getattr(res, "template", None)
+    if tpl is not None and getattr(res, "vertices", None) is not None:
+        from .export import save_glb
+
+        save_glb(path, res.vertices, tpl.faces, uv=tpl.uv, texture=tpl.texture)
+    else:
+        from .export import save_mesh
+
+        save_mesh(res.mesh, path)
+
+
+class _Arrays:
+    """A mesh as the figures read it: ``vertices`` and ``faces``."""
+
+    def __init__(self, vertices, faces):
+        self.vertices, self.faces = vertices, faces
+
+
+def _fitted_mesh(res):
+    """The fitted leaf for a figure: its vertices and the template's faces where the fit has
+    them (no trimesh), else its ``mesh``."""
+    tpl = getattr(res, "template", None)
+    if tpl is not None and getattr(res, "vertices", None) is not None:
+        return _Arrays(res.vertices, tpl.faces)
+    return res.mesh
 
 
 def _traits_line(traits) -> str:
@@ -71,7 +100,7 @@ def _photo_overlay(path, res, photo, target_mask) -> None:
     )
     if target_mask is None:
         target_mask = res.target_masks[0]
-    plot_fit_overlay(photo, target_mask, fitted, mesh3d=res.mesh, path=path, title=title)
+    plot_fit_overlay(photo, target_mask, fitted, mesh3d=_fitted_mesh(res), path=path, title=title)
 
 
 def _points_figure(path, res, cloud) -> None:
@@ -85,7 +114,7 @@ def _points_figure(path, res, cloud) -> None:
         near = f"points within {10 * q['median_cm']:.1f} mm of the leaf (median), coverage {100 * q.get('coverage', float('nan')):.0f}%   "
     title = f"{'' if res.converged else 'NOT CONVERGED   '}{near}" + _traits_line(res.traits)
     placed = np.asarray(res.vertices, dtype=float) + np.asarray(res.pose["base_xyz"], dtype=float)
-    plot_points_fit(cloud.xyz, placed, np.asarray(res.mesh.faces), path=path, title=title)
+    plot_points_fit(cloud.xyz, placed, np.asarray(_fitted_mesh(res).faces), path=path, title=title)
 
 
 def _summary(res, source: dict, template_desc, seconds, units: str = _UNITS) -> dict:

@@ -86,6 +86,37 @@ _EIGHT = np.ones((3, 3), bool)
 
 
 _LAB_LAST: list = []  # [(key, lab)] of the last image converted
+_SRGB_LINEAR: list = []  # [the 256 linearised sRGB levels]
+
+
+def _rgb2lab(img: np.ndarray) -> np.ndarray:
+    """``skimage.color.rgb2lab`` (D65, 2°), bit for bit, twice as fast for uint8: the sRGB
+    linearisation (a power per channel value) is looked up among the 256 levels."""
+    from skimage.color import rgb2lab
+
+    if img.dtype != np.uint8 or img.ndim < 2 or img.shape[-1] != 3:
+        return rgb2lab(img)
+    from skimage.color.colorconv import xyz_from_rgb, xyz_tristimulus_values
+    from skimage.util import img_as_float
+
+    if not _SRGB_LINEAR:
+        v = img_as_float(np.arange(256, dtype=np.uint8))
+        m = v > 0.04045
+        v[m] = np.power((v[m] + 0.055) / 1.055, 2.4)
+        v[~m] /= 12.92
+        _SRGB_LINEAR.append(v)
+    arr = _SRGB_LINEAR[0][img]
+    arr = arr @ xyz_from_rgb.T.astype(arr.dtype)
+    arr /= xyz_tristimulus_values(illuminant="D65", observer="2", dtype=arr.dtype)
+    m = arr > 0.008856
+    arr[m] = np.cbrt(arr[m])
+    arr[~m] = 7.787 * arr[~m] + 16.0 / 116.0
+    x, y, z = arr[..., 0], arr[..., 1], arr[..., 2]
+    out = np.empty(arr.shape)
+    out[..., 0] = 116.0 * y - 16.0
+    out[..., 1] = 500.0 * (x - y)
+    out[..., 2] = 200.0 * (y - z)
+    return out
 
 
 def _lab(image: np.ndarray) -> np.ndarray:
@@ -94,16 +125,14 @@ def _lab(image: np.ndarray) -> np.ndarray:
     conversion costs about 0.1 s, its key (a hash of the pixels) 2 ms."""
     import hashlib
 
-    from skimage.color import rgb2lab
-
     img = np.ascontiguousarray(image)
     if img.size < 4096:  # a colour or two: not worth keeping
-        return rgb2lab(img)
+        return _rgb2lab(img)
     key = (img.shape, img.dtype.str, hashlib.blake2b(img.data, digest_size=16).digest())
     last = _LAB_LAST[-1] if _LAB_LAST else None  # one read: threads of a batch share it
     if last is not None and last[0] == key:
         return last[1]
-    lab = rgb2lab(img)
+    lab = _rgb2lab(img)
     lab.setflags(write=False)
     _LAB_LAST[:] = [(key, lab)]
     return lab

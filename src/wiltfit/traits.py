@@ -154,8 +154,10 @@ def leaf_traits(
     WiltfitError
         If ``vertices`` or ``joints`` have the wrong shape or dtype, or are not finite.
     """
-    rest_vertices = np.asarray(model.mesh.vertices, dtype=float)
-    faces = np.asarray(model.mesh.faces)
+    # a LeafModel's own arrays (its trimesh is built only when asked for); else the mesh's
+    rest = model if hasattr(model, "vertices") and hasattr(model, "faces") else model.mesh
+    rest_vertices = np.asarray(rest.vertices, dtype=float)
+    faces = np.asarray(rest.faces)
     v = _check_vertices(vertices, rest_vertices.shape[0])
     skel = model.skeleton
     rest_joints = np.asarray(skel.rest, dtype=float)

@@ -407,11 +407,11 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args, r,
     nv = len(views)
     world_pad, off, t, world_j = sol.world(jnp.asarray(y), args.tpl, nv)
     off = np.asarray(off)
-    nV, nJ = len(template.mesh.vertices), template.n_joints
+    nV, nJ = len(template.vertices), template.n_joints
     world_v, t, world_j = np.asarray(world_pad)[:nV], np.asarray(t)[:nJ], np.asarray(world_j)[:nJ]
     p = y[:N_POSE]
     scale = float(np.exp(p[3]))
-    faces = np.asarray(template.mesh.faces)
+    faces = np.asarray(template.faces)
     masks, ious, pixels, bases, quality = [], [], [], [], []
     for k, v in enumerate(views):
         # projected at the bucket's size (one compiled projection), then cut to the template's
@@ -454,11 +454,10 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args, r,
     converged = (
         finite and traits is not None and solved and all(q["boundary_px"] <= q["tolerance_px"] for q in quality)
     )
-    mesh = template.mesh_with_vertices(world_v)
     return FitResult(
         t=t, t_se=t_se, pose=poseinfo, pose_se=pose_se, residual_px=rms, iou=min(ious), iou_per_view=ious,
         quality=quality, converged=bool(converged), result=result, message="; ".join(messages), steps=int(steps),
-        vertices=world_v, joints=world_j, mesh=mesh, traits=traits, masks=masks,
+        vertices=world_v, joints=world_j, traits=traits, masks=masks, template=template,
         target_masks=[v.mask for v in views], params=y, pixels=pixels, cost=float(r @ r),
     )
 

@@ -341,7 +341,7 @@ def _pick_end(sol, lay, template, Ys, loss, args) -> tuple[int, str]:
     for i in range(len(Ys)):
         if not (ok[i] and loss[i] <= END_COST * lb):
             continue
-        v, j = _placed(sol, args.tpl, Ys[i], np.asarray(tg.anchor), len(template.mesh.vertices))
+        v, j = _placed(sol, args.tpl, Ys[i], np.asarray(tg.anchor), len(template.vertices))
         far = pts[_off_leaf(point_distances(pts, v, lay))]
         nb = np.linalg.norm(far - j[0], axis=1) < np.linalg.norm(far - j[tip], axis=1)
         info[i] = ((int(nb.sum()) - int((~nb).sum()), -float(loss[i])), j[0])
@@ -364,7 +364,7 @@ def _trimmed(sol, lay, template, y, args) -> PointTarget:
 
     tg = args.targets[0]
     pts, w = _target_points(tg)
-    v, j = _placed(sol, args.tpl, y, np.asarray(tg.anchor), len(template.mesh.vertices))
+    v, j = _placed(sol, args.tpl, y, np.asarray(tg.anchor), len(template.vertices))
     d = point_distances(pts, v, lay)
     far = _off_leaf(d) & (w > 0)
     drop = far.copy()
@@ -412,7 +412,7 @@ def _finish(sol, lay, template, xyz, anchor, y, code, steps, args, r, J) -> FitR
 
     y, finite, messages = checked_params(y)
     world_pad, off, t, world_j = sol.world(jnp.asarray(y), args.tpl, 1, 3)
-    nV, nJ = len(template.mesh.vertices), template.n_joints
+    nV, nJ = len(template.vertices), template.n_joints
     world_v, t, world_j = np.asarray(world_pad)[:nV], np.asarray(t)[:nJ], np.asarray(world_j)[:nJ]
     base_xyz = np.asarray(anchor) + np.asarray(off)[0] * POINT_UNIT_CM
     p = y[:N_POSE]
@@ -426,7 +426,7 @@ def _finish(sol, lay, template, xyz, anchor, y, code, steps, args, r, J) -> FitR
     # the leaf's surface near the points: its samples within the tolerance of a point
     from scipy.spatial import cKDTree
 
-    samp = np.concatenate([placed, placed[np.asarray(template.mesh.faces)].mean(axis=1)])
+    samp = np.concatenate([placed, placed[np.asarray(template.faces)].mean(axis=1)])
     cover = float(np.mean(cKDTree(xyz).query(samp, k=1)[0] <= 2.0 * tol))
     quality = dict(
         median_cm=med, rms_cm=float(np.sqrt(np.mean(d[inl] ** 2))), p90_cm=float(np.percentile(d, 90)),
@@ -461,6 +461,6 @@ def _finish(sol, lay, template, xyz, anchor, y, code, steps, args, r, J) -> FitR
     return FitResult(
         t=t, t_se=t_se, pose=poseinfo, pose_se=pose_se, residual_px=rms, iou=math.nan, iou_per_view=[],
         quality=[quality], converged=bool(converged), result=OUTCOMES[code], message="; ".join(messages),
-        steps=int(steps), vertices=world_v, joints=world_j, mesh=template.mesh_with_vertices(world_v), traits=traits,
+        steps=int(steps), vertices=world_v, joints=world_j, template=template, traits=traits,
         params=y, cost=float(np.asarray(r) @ np.asarray(r)),
     )

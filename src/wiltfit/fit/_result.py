@@ -154,7 +154,8 @@ class FitResult:
     joints : (n, 3) float
         Deformed joint positions, world frame.
     mesh : trimesh.Trimesh
-        The deformed mesh (same faces, UVs and texture as the template).
+        The deformed mesh (same faces, UVs and texture as the template), built from
+        ``vertices`` on first use.
     traits : LeafTraits or None
         Traits of the fitted leaf (``None`` only if the fit produced no finite shape).
     masks : list of (H, W) bool
@@ -168,6 +169,8 @@ class FitResult:
     cost : float
         The objective at the fit: the sum of squares of the last stage's residual (silhouette
         terms and priors), px².
+    template : LeafModel
+        The template that was fitted (its faces, UVs and texture are the mesh's).
     """
 
     t: np.ndarray
@@ -184,13 +187,26 @@ class FitResult:
     steps: int
     vertices: np.ndarray
     joints: np.ndarray
-    mesh: Any
     traits: Any
     masks: list = field(repr=False, default_factory=list)
     target_masks: list = field(repr=False, default_factory=list)
     params: np.ndarray = field(repr=False, default=None)
     pixels: list = field(repr=False, default_factory=list)
     cost: float = math.nan
+    template: Any = field(repr=False, default=None)
+    _mesh: Any = field(init=False, repr=False, default=None, compare=False)
+
+    @property
+    def mesh(self):
+        """The fitted mesh (``trimesh.Trimesh``), built from ``vertices`` and the template on
+        first use (a fit that only writes its numbers, GLB and figure needs no trimesh)."""
+        if self._mesh is None and self.template is not None:
+            self._mesh = self.template.mesh_with_vertices(self.vertices)
+        return self._mesh
+
+    @mesh.setter
+    def mesh(self, value) -> None:
+        self._mesh = value
 
     @property
     def boundary_px(self) -> float:

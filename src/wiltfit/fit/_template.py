@@ -211,8 +211,8 @@ class Layout:
         n_other = len(veins) - 1
         n_coef = 3 + (3 + n_other if n_other > 0 else 0)
         self.n_coef_used = n_coef
-        verts = np.asarray(model.mesh.vertices, dtype=float)
-        faces = np.asarray(model.mesh.faces, dtype=np.int64)
+        verts = np.asarray(model.vertices, dtype=float)
+        faces = np.asarray(model.faces, dtype=np.int64)
         b = model.binding
         if pad:
             size = bucket_sizes(n, verts.shape[0], faces.shape[0], n_coef)

@@ -338,8 +338,8 @@ def test_a_detached_piece_of_the_tip_is_no_stem():
     assert _detached_stem(leaf, notched).any()
 
 
-def edge_on_leaf(arc, widths, away, gap, *, colours, blur, noise, rng, shape=(400, 560)):
-    """A leaf seen edge-on, drawn along ``arc`` (k, 2) px ``widths`` wide, and a 9 px stem from
+def edge_on_leaf(arc, widths, away, gap, *, colours, blur, noise, rng, shape=(400, 560), stem_width=9):
+    """A leaf seen edge-on, drawn along ``arc`` (k, 2) px ``widths`` wide, and a stem (9 px) from
     ``gap`` px beyond its base (``arc[0]``) in direction ``away``, running off the image.
     ``colours`` are the backdrop's, the stem's and the leaf's; the image is blurred by ``blur``
     px and gets noise of ``noise`` DN. Returns the image, the leaf and stem masks and the base."""
@@ -352,7 +352,7 @@ def edge_on_leaf(arc, widths, away, gap, *, colours, blur, noise, rng, shape=(40
         cv2.line(leaf, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), 1, max(1, int(round(w))))
     base = arc[0]
     stem = np.zeros((H, W), np.uint8)
-    cv2.line(stem, tuple(np.round(base + gap * away).astype(int)), tuple(np.round(base + 600 * away).astype(int)), 1, 9)
+    cv2.line(stem, tuple(np.round(base + gap * away).astype(int)), tuple(np.round(base + 600 * away).astype(int)), 1, stem_width)
     leaf, stem = leaf.astype(bool), stem.astype(bool) & ~leaf.astype(bool)
     backdrop, stem_rgb, leaf_rgb = colours
     img = np.empty((H, W, 3))
@@ -470,3 +470,24 @@ def test_the_lab_conversion_is_skimages_bit_for_bit():
     assert np.array_equal(_rgb2lab(img), rgb2lab(img))
     f = img.astype(np.float64) / 255.0  # other dtypes go to skimage itself
     assert np.array_equal(_rgb2lab(f), rgb2lab(f))
+
+
+def test_a_green_leaf_too_thin_to_seed_the_mask_is_found_on_its_own():
+    """A narrow leaf seen edge-on in a 960x720 photo, nowhere 6 px thick, on a brown stem as thin:
+    no piece of it is as thick as the cleanup asks of a seed there (thin strips on their own
+    are frame or tray edges), so nothing was found ("no leaf found", leafgen's held-out seed
+    2128). A strip that ends inside the image is now kept when nothing thicker is there; one
+    running into the border is not."""
+    kw = dict(colours=((226, 228, 232), (95, 75, 40), (60, 140, 45)), blur=0.7, noise=2.0, shape=(720, 960))
+    s = np.linspace(0, 1, 160)
+    arc = np.column_stack([420 + 260 * s, 330 - 80 * s + 20 * s**2])
+    img, leaf, stem, base = edge_on_leaf(arc, 3.0 * (1 - s) ** 0.7 + 1.0, np.array([-0.5, np.sqrt(0.75)]), 0.0,
+                                         rng=np.random.default_rng(5), stem_width=4, **kw)
+    got = segment_leaf(img)
+    assert mask_iou(got, leaf) >= 0.8
+    assert got[stem].mean() <= 0.1, "the stem is taken for the leaf"
+    # the same strip run into the image's edge (a frame or tray edge) is still no leaf
+    edge = np.column_stack([np.linspace(-10, 400, 160), np.full(160, 300.0)])
+    img2, _, _, _ = edge_on_leaf(edge, np.full(159, 4.0), np.array([0.0, 1.0]), 2000.0, rng=np.random.default_rng(6), **kw)
+    with pytest.raises(WiltfitError, match="no leaf found"):
+        segment_leaf(img2)

@@ -120,6 +120,7 @@ class _Case:
     temporal_weight: float = 0.0
     starts: Sequence | None = None
     robust_px: float | None = None
+    pull: float = 0.0  # rad: the tilt of the direction the joints turn toward (0: straight down)
 
 
 def _robust_px(views, template, robust_px: float | None = None) -> list[float]:
@@ -135,6 +136,33 @@ def _robust_px(views, template, robust_px: float | None = None) -> list[float]:
 
 
 def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
+    """The fit of one leaf: by eq. (1) (:func:`_fit_pulled`), and where that hangs steeply
+    and does not match the photo, also with the joints turning toward a direction past
+    vertical (a leaf whose tip curls back under); the better match is the answer."""
+    res = _fit_pulled(case, solver, max_steps)
+    if (res.converged or case.pull or all(v.view == "top" for v in case.views)
+            or not _droop_of(res) >= HOOK_DROOP_DEG):
+        return res
+    gap = _outline_gap(res, case.views)
+    best, best_gap = res, gap
+    for tilt in PULL_TILTS_DEG:
+        other = _fit_pulled(replace(case, pull=math.radians(tilt)), solver, max_steps)
+        other.steps += best.steps
+        g = _outline_gap(other, case.views)
+        if not _droop_of(other) >= _droop_of(res) - RIVAL_DROOP_DEG:
+            # a hook hangs at least as steeply as the chain that stops at vertical; one that
+            # does not is another reading of the photo (a leaf upright from the other end)
+            best.steps = other.steps
+        elif other.converged and not (best.converged and best_gap <= g):
+            best, best_gap = other, g
+        elif not best.converged and g + VISIBLE_PX < best_gap:
+            best, best_gap = other, g
+        else:
+            best.steps = other.steps
+    return best
+
+
+def _fit_pulled(case: _Case, solver, max_steps: int) -> FitResult:
     views, template = case.views, case.template
     sol = get_solver(solver, max_steps)
     # from above alone, raised and lowered leaves look alike: the inclination is held near 0
@@ -154,7 +182,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
 
 
     def args_for(stage):
-        return _stage_args(lay, targets, stage, incline, y_ref, known, robust)
+        return _stage_args(lay, targets, stage.replace(pull=case.pull), incline, y_ref, known, robust)
 
     steps = 0
     sol1 = get_solver(solver, min(max_steps, STAGE1_STEPS))
@@ -162,7 +190,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     anchors = [np.asarray(v.camera.anchor, dtype=float) if isinstance(v.camera, OrthographicCamera) else np.zeros(2) for v in views]
     Y, keys = candidates(views, lay, template, anchors=anchors, starts=case.starts)
     a1 = args_for(STAGES["profile"])
-    a0 = _score_args(lay, views, incline, y_ref, known, robust)
+    a0 = _score_args(lay, views, incline, y_ref, known, robust, case.pull)
     losses = score_starts(sol, Y, a0)
     pick = pick_diverse(losses, keys, N_TRACKS)
     Y0 = [Y[i] for i in pick]
@@ -261,10 +289,10 @@ def _stage_args(lay, targets, stage, incline, y_ref, known, robust):
     return make_args(lay.arrays, targets, stage.replace(incline=incline), y_ref=y_ref, base_known=known, robust_px=robust)
 
 
-def _score_args(lay, views, incline, y_ref, known, robust):
+def _score_args(lay, views, incline, y_ref, known, robust, pull=0.0):
     """Stage 0's arguments: the first stage's, on fewer silhouette samples."""
     coarse = [ViewTarget.from_mask(v.mask, v.camera, sdf=v.sdf, **SCORE_SAMPLES) for v in views]
-    return _stage_args(lay, coarse, STAGES["profile"], incline, y_ref, known, robust)
+    return _stage_args(lay, coarse, STAGES["profile"].replace(pull=pull), incline, y_ref, known, robust)
 
 
 def prefetch(template, *, view: str = "side", solver: str = "levenberg-marquardt", max_steps: int = 60) -> None:
@@ -290,7 +318,7 @@ def prefetch(template, *, view: str = "side", solver: str = "levenberg-marquardt
     # in the order the fit needs them: scoring, solving, then the world the result reads
     sol.prepare_loss(np.zeros((SCORE_CHUNK, lay.n_params)), _score_args(lay, views, incline, y_ref, known, robust))
     sol.prepare(np.zeros((1, lay.n_params)), args)
-    sol.world.lower(jnp.zeros(lay.n_params), args.tpl, 1).compile()
+    sol.world.lower(jnp.zeros(lay.n_params), args.tpl, 1, 2, args.w.pull).compile()
 
 
 def _outline_gap(res: FitResult, views) -> float:
@@ -310,6 +338,13 @@ VISIBLE_PX = 1.0
 #: strays less by more than this (:func:`_free_wins`).
 OVERRULE_PX = 4.0
 
+#: deg: a fit by eq. (1) that hangs at least this steeply (chord droop) and is not within
+#: tolerance is fitted again with the joints turning toward a direction this many degrees past
+#: straight down, back toward the base (a tip curled under: eq. (1)'s joints, each turning toward
+#: straight down, hang at most vertical); the better match wins (:func:`_fit_case`).
+HOOK_DROOP_DEG = 30.0
+PULL_TILTS_DEG = (45.0,)
+
 #: Two starts whose first-stage costs are within this factor explain the photo about as well.
 RIVAL_COST = 1.25
 #: ... and if their chord droops differ by more than this (deg), the photo does not decide.
@@ -323,7 +358,7 @@ def _rivals(sol, lay, Ys, loss, best, args, n_views) -> str:
     tip = int(lay.veins[0][-1])
 
     def droop(y):
-        _, _, _, joints = sol.world(jnp.asarray(y), args.tpl, n_views)
+        _, _, _, joints = sol.world(jnp.asarray(y), args.tpl, n_views, 2, args.w.pull)
         d = np.asarray(joints[tip] - joints[0])
         return math.degrees(math.atan2(-d[2], math.hypot(d[0], d[1])))
 
@@ -405,7 +440,7 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args, r,
     ``J``: the residual and its Jacobian at ``y``, from the solve)."""
     y, finite, messages = checked_params(y)
     nv = len(views)
-    world_pad, off, t, world_j = sol.world(jnp.asarray(y), args.tpl, nv)
+    world_pad, off, t, world_j = sol.world(jnp.asarray(y), args.tpl, nv, 2, args.w.pull)
     off = np.asarray(off)
     nV, nJ = len(template.vertices), template.n_joints
     world_v, t, world_j = np.asarray(world_pad)[:nV], np.asarray(t)[:nJ], np.asarray(world_j)[:nJ]
@@ -426,7 +461,7 @@ def _finish(sol, lay: Layout, template, views, targets, y, code, steps, args, r,
     t_se, pose_se = standard_errors(lay, y, r, J, nJ, scale)
     poseinfo = dict(
         azimuth_deg=math.degrees(p[0]), inclination_deg=math.degrees(p[1]), roll_deg=math.degrees(p[2]),
-        scale=scale, base_px=bases,
+        scale=scale, base_px=bases, pull_deg=math.degrees(float(args.w.pull)),
     )
     n_sil = sum(tg.n_samples for tg in targets) + args.tpl.inside_w.shape[0] * nv
     rms = float(np.sqrt(np.sum(r[:n_sil] ** 2)))  # residual rows are pre-normalised to a mean
@@ -566,6 +601,16 @@ def fit_views(
     Returns
     -------
     FitResult
+
+    Notes
+    -----
+    Each joint turns toward straight down by eq. (1), so the fitted chain hangs at most
+    vertical. Where that fit hangs steeply (chord droop ``HOOK_DROOP_DEG`` or more) and is not
+    within tolerance, and a side view is among the views, the leaf is fitted again with every
+    joint turning toward a direction ``PULL_TILTS_DEG`` past straight down, back toward the
+    base (a tip curled under, toward the stem). That fit is the answer if it hangs at least
+    about as steeply and converges, or matches visibly better; ``pose["pull_deg"]`` says
+    which.
     """
     views = _check_views(views)
     if temporal_weight < 0:

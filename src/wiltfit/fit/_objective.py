@@ -53,6 +53,9 @@ class Stage:
         Prior weights (see the module docstring).
     sharpness : float
         1/px: how quickly the silhouette penalties vanish on the right side of an edge.
+    pull : float
+        Not a weight: how far (rad) the direction every joint turns toward is tilted from
+        straight down, back toward the leaf's base (:func:`pull_in_leaf`); 0 is eq. (1).
     """
 
     name: str
@@ -66,6 +69,7 @@ class Stage:
     ref: float = 0.0
     sharpness: float = 1.0
     incline: float = 0.0
+    pull: float = 0.0
 
     def replace(self, **kw) -> "Stage":
         from dataclasses import replace
@@ -77,7 +81,8 @@ class Stage:
 
 
 class Weights(eqx.Module):
-    """A stage's prior weights as arrays (traced: changing them does not recompile)."""
+    """A stage's prior weights (and its pull) as arrays (traced: changing them does not
+    recompile)."""
 
     delta: Float[Array, ""]
     smooth: Float[Array, ""]
@@ -89,6 +94,7 @@ class Weights(eqx.Module):
     ref: Float[Array, ""]
     sharpness: Float[Array, ""]
     incline: Float[Array, ""]
+    pull: Float[Array, ""]
 
 
 #: The stages. 1: pose and profiles from many starts (per-joint corrections pinned by a stiff
@@ -123,15 +129,34 @@ def _split(y, n_views: int, n_coef: int, offset_dim: int = 2):
     return p, off, y[c0 : c0 + n_coef], y[c0 + n_coef :]
 
 
-def world_vertices(y, tpl: TemplateArrays, n_views: int, offset_dim: int = 2):
+def pull_in_leaf(R, tilt):
+    """The direction eq. (1) turns every joint toward, in the leaf frame: world down
+    (:func:`wiltfit.camera.gravity_in_leaf`) tilted by ``tilt`` rad toward the leaf's base
+    (against the horizontal heading of its +X). At ``tilt`` 0 it is world down exactly.
+
+    A leaf that curls past vertical (its tip turned back under, toward the stem) is out of
+    reach of joints that each turn toward straight down: the chain hangs at most vertical. Its
+    joints turning toward a direction past vertical reach such a hook."""
+    from ..kinematics import safe_norm
+
+    down = gravity_in_leaf(R)
+    h = jnp.stack([R[0, 0], R[1, 0], jnp.zeros_like(R[0, 0])])
+    n = safe_norm(h)
+    h = jnp.where(n > 1e-9, h / jnp.where(n > 1e-9, n, 1.0), jnp.zeros(3))
+    # R.T @ (-cos(tilt) z - sin(tilt) h): exactly gravity_in_leaf(R) at tilt 0
+    return jnp.cos(tilt) * down - jnp.sin(tilt) * (R.T @ h)
+
+
+def world_vertices(y, tpl: TemplateArrays, n_views: int, offset_dim: int = 2, pull=0.0):
     """``(world vertices (V, 3) cm, base offsets (views, offset_dim), t (J,), joints (J, 3) cm)``
     of unscaled parameters ``y`` (a photo's offset is a pixel shift, px; a cloud's a 3D
-    translation in :data:`wiltfit.residual.POINT_UNIT_CM`). Pure JAX."""
+    translation in :data:`wiltfit.residual.POINT_UNIT_CM`), the joints turning toward
+    :func:`pull_in_leaf` (``pull``, rad; 0: straight down, eq. (1)). Pure JAX."""
     p, off, coef, delta = _split(y, n_views, tpl.basis.shape[1], offset_dim)
     R = leaf_rotation(jnp.rad2deg(p[0]), jnp.rad2deg(p[1]), jnp.rad2deg(p[2]))
     scale = jnp.exp(p[3])
     t = t_of_z(tpl.basis @ coef + delta, tpl.t_up)
-    P, Rj = pose(tpl.rest, tpl.parent, t, down=gravity_in_leaf(R))
+    P, Rj = pose(tpl.rest, tpl.parent, t, down=pull_in_leaf(R, pull))
     verts = skin(P, Rj, tpl.rest, tpl.vertices, tpl.bind_joints, tpl.bind_weights)
     return scale * verts @ R.T, off, t, scale * P @ R.T
 
@@ -143,7 +168,7 @@ def residual(ys, args: FitArgs):
     nv = len(args.targets)
     dim = args.targets[0].offset_dim  # every target of a fit is of one kind
     y = ys / args.colscale
-    world, off, t, _ = world_vertices(y, tpl, nv, dim)
+    world, off, t, _ = world_vertices(y, tpl, nv, dim, w.pull)
     res = []
     for k, tg in enumerate(args.targets):
         if isinstance(tg, PointTarget):  # a cloud: the mesh in the target's frame and unit

@@ -143,8 +143,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     if (res.converged or case.pull or all(v.view == "top" for v in case.views)
             or not _droop_of(res) >= HOOK_DROOP_DEG):
         return res
-    gap = _outline_gap(res, case.views)
-    best, best_gap = res, gap
+    best, best_gap = res, _outline_gap(res, case.views)
     for tilt in PULL_TILTS_DEG:
         other = _fit_pulled(replace(case, pull=math.radians(tilt)), solver, max_steps)
         other.steps += best.steps

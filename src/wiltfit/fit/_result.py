@@ -129,9 +129,10 @@ class FitResult:
         ``azimuth_deg``, ``inclination_deg``, ``roll_deg``, ``scale`` and ``base_px`` (the leaf
         base's pixel in each view); for a photo, ``pull_deg``: 0 where every joint turned toward
         straight down (eq. (1)), else how far past straight down, back toward the base, the
-        direction they turned toward lies (a leaf curled under; :func:`wiltfit.fit.fit_views`). From a side view alone the inclination trades off against
-        the wilting of the first midvein joint (nearly the same shape): read the shape and the
-        traits rather than the inclination alone.
+        direction they turned toward lies (a leaf curled under; :func:`wiltfit.fit.fit_views`).
+        From a side view alone the inclination trades off against the wilting of the first
+        midvein joint (nearly the same shape): read the shape and the traits rather than the
+        inclination alone.
     pose_se : dict
         Standard errors of the pose entries (degrees, scale, px); NaN where undetermined.
     residual_px : float

@@ -53,34 +53,30 @@ def write_outputs(out, res, photo, summary: dict, *, target_mask=None, extra: di
             (tmp / name).write_bytes(data)
 
 
-def _leaf_glb(path, res) -> None:
-    """``leaf.glb`` of a fit: from its vertices and its template's faces, UVs and texture (no
-    trimesh to load), or from its ``mesh`` where it carries no template."""
+def _template_of(res):
+    """The template of a fit that carries its vertices and template (its GLB and figures are
+    drawn from those arrays, with no trimesh to load), else None (use its ``mesh``)."""
     tpl = getattr(res, "template", None)
-    if tpl is not None and getattr(res, "vertices", None) is not None:
-        from .export import save_glb
+    return tpl if tpl is not None and getattr(res, "vertices", None) is not None else None
 
-        save_glb(path, res.vertices, tpl.faces, uv=tpl.uv, texture=tpl.texture)
-    else:
-        from .export import save_mesh
 
+def _leaf_glb(path, res) -> None:
+    """``leaf.glb`` of a fit."""
+    from .export import save_glb, save_mesh
+
+    tpl = _template_of(res)
+    if tpl is None:
         save_mesh(res.mesh, path)
-
-
-class _Arrays:
-    """A mesh as the figures read it: ``vertices`` and ``faces``."""
-
-    def __init__(self, vertices, faces):
-        self.vertices, self.faces = vertices, faces
+    else:
+        save_glb(path, res.vertices, tpl.faces, uv=tpl.uv, texture=tpl.texture)
 
 
 def _fitted_mesh(res):
-    """The fitted leaf for a figure: its vertices and the template's faces where the fit has
-    them (no trimesh), else its ``mesh``."""
-    tpl = getattr(res, "template", None)
-    if tpl is not None and getattr(res, "vertices", None) is not None:
-        return _Arrays(res.vertices, tpl.faces)
-    return res.mesh
+    """The fitted leaf for a figure: anything with ``vertices`` and ``faces``."""
+    from types import SimpleNamespace
+
+    tpl = _template_of(res)
+    return res.mesh if tpl is None else SimpleNamespace(vertices=res.vertices, faces=tpl.faces)
 
 
 def _traits_line(traits) -> str:

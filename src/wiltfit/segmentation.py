@@ -465,14 +465,13 @@ def _clean(
                 # plant: a leaf fragment is thicker than its petiole ever is.
                 edt = _edt(seed)
                 thick = ndimage.maximum(edt, lab, np.arange(n + 1))
+                keep[0] = False
                 big = keep.copy()
                 keep &= 2.0 * np.asarray(thick) - 1.0 >= min_thickness
-                keep[0] = False
                 if not keep.any():
                     # Nothing is that thick: a narrow leaf seen edge-on may be all there is.
                     # A frame or tray edge runs into the image's border; a leaf's blade (its
                     # stem cut off) ends inside it.
-                    big[0] = False
                     grown, m = ndimage.label(levels.grow | big[lab], structure=_EIGHT)
                     edge = np.zeros(m + 1, bool)
                     edge[np.concatenate([grown[[0, -1], :].ravel(), grown[:, [0, -1]].ravel()])] = True

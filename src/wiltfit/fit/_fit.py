@@ -143,21 +143,19 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     if (res.converged or case.pull or all(v.view == "top" for v in case.views)
             or not _droop_of(res) >= HOOK_DROOP_DEG):
         return res
-    best, best_gap = res, _outline_gap(res, case.views)
+    best, best_gap, steps = res, _outline_gap(res, case.views), res.steps
     for tilt in PULL_TILTS_DEG:
         other = _fit_pulled(replace(case, pull=math.radians(tilt)), solver, max_steps)
-        other.steps += best.steps
-        g = _outline_gap(other, case.views)
+        steps += other.steps
+        # a hook hangs at least as steeply as the chain that stops at vertical; one that does
+        # not is another reading of the photo (a leaf upright from the other end)
         if not _droop_of(other) >= _droop_of(res) - RIVAL_DROOP_DEG:
-            # a hook hangs at least as steeply as the chain that stops at vertical; one that
-            # does not is another reading of the photo (a leaf upright from the other end)
-            best.steps = other.steps
-        elif other.converged and not (best.converged and best_gap <= g):
+            continue
+        g = _outline_gap(other, case.views)
+        if (other.converged and not (best.converged and best_gap <= g)) or (
+                not best.converged and g + VISIBLE_PX < best_gap):
             best, best_gap = other, g
-        elif not best.converged and g + VISIBLE_PX < best_gap:
-            best, best_gap = other, g
-        else:
-            best.steps = other.steps
+    best.steps = steps
     return best
 
 

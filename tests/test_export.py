@@ -72,6 +72,16 @@ def test_a_glb_from_arrays_is_the_meshs_byte_for_byte(wilted, scanned, tmp_path)
         a = save_mesh(mesh, tmp_path / f"a{k}" / "leaf.glb")
         b = save_glb(tmp_path / f"b{k}" / "leaf.glb", mesh.vertices, m.faces, uv=m.uv, texture=m.texture)
         assert a.read_bytes() == b.read_bytes()
+    m, mesh = wilted
+    with pytest.raises(WiltfitError, match="folder does not exist"):
+        save_glb(tmp_path / "nowhere" / "leaf.glb", mesh.vertices, m.faces)
+    bad = np.array(mesh.vertices)
+    bad[0, 0] = np.nan
+    with pytest.raises(WiltfitError, match="NaN"):
+        save_glb(tmp_path / "leaf.glb", bad, m.faces)
+    with pytest.raises(WiltfitError, match="faces"):
+        save_glb(tmp_path / "leaf.glb", mesh.vertices, m.faces[:, :2])
+    assert not list(tmp_path.glob("leaf*"))  # nothing half-written
 
 
 def test_glb_embeds_the_texture_pixel_for_pixel(wilted, scanned, glbs):

@@ -68,10 +68,13 @@ def _glb(mesh, p: Path) -> None:
 def save_glb(path, vertices, faces, *, uv=None, texture=None) -> Path:
     """Write one leaf mesh given as arrays (cm, +Z up) to GLB as :func:`save_mesh` does, with
     no trimesh: a fit's ``leaf.glb`` from its vertices and its template's faces, UVs and
-    texture."""
+    texture. Raises :class:`WiltfitError` for a missing folder or arrays of the wrong shape, or
+    vertices that are not finite."""
     from ._gltf import Part, write_glb
 
     p = Path(path)
+    if not p.parent.is_dir():
+        raise WiltfitError(f"path's folder does not exist: {str(p.parent)!r}")
     part = Part(name=_obj_name(p.stem), vertices=np.asarray(vertices, dtype=float), faces=np.asarray(faces, dtype=np.int64),
                 uv=None if uv is None else np.asarray(uv, dtype=float), texture=texture)
     write_glb(p, [part], root_name="leaf")

@@ -320,3 +320,25 @@ def test_a_traced_step_budget_stops_where_a_static_max_steps_does(budget):
         assert result == optx.RESULTS.nonlinear_max_steps_reached
     else:
         assert result == optx.RESULTS.successful and np.allclose(np.asarray(value), [1.0, 1.0])
+
+
+def test_the_mirror_check_finds_a_preset_symmetric_and_a_skewed_leaf_not():
+    from wiltfit.fit._template import _mirror_symmetric
+
+    model = synth.make_case(0, view="side", **SIDE).model
+    lay = layout_of(model, 1)
+    v, r, L = np.asarray(model.vertices), np.asarray(model.skeleton.rest, dtype=float), float(model.length_cm)
+    assert _mirror_symmetric(v, r, L) == lay.symmetric
+    # the same leaf mirrored is as symmetric; a leaf with one vertex moved, or sheared, is not
+    flip = np.array([1.0, -1.0, 1.0])
+    assert _mirror_symmetric(v * flip, r * flip, L) == lay.symmetric
+    moved = v.copy()
+    moved[len(v) // 2, 1] += 0.01 * L
+    assert not _mirror_symmetric(moved, r, L)
+    shear = v.copy()
+    shear[:, 1] += 0.05 * shear[:, 0]
+    assert not _mirror_symmetric(shear, r, L)
+    # a symmetric set of Y values is not enough: the points must pair up
+    pts = np.array([[0.0, 1.0, 0.0], [1.0, -1.0, 0.0]])
+    assert not _mirror_symmetric(pts, pts, 1.0)
+    assert _mirror_symmetric(np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]), np.zeros((1, 3)), 1.0)

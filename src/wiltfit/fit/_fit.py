@@ -741,12 +741,6 @@ def _without_stem(mask: np.ndarray, whole: np.ndarray | None):
     return mask, np.array([float(cu.mean()), float(cv.mean())])
 
 
-def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
-    from scipy import ndimage
-
-    return ndimage.binary_dilation(mask, iterations=r)
-
-
 def _without_petiole(mask: np.ndarray, photo) -> np.ndarray:
     """A top view's silhouette with the petiole cut off as a template's is
     (:func:`wiltfit.scan.find_base_tip`): the template has no petiole, and a stalk left in the

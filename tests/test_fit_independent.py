@@ -157,3 +157,37 @@ def test_most_independent_side_photos_converge(photo_fits):
                    strict=False)
 def test_independent_side_photos_meet_the_targets(photo_fits):
     _assert_side_targets(photo_fits)
+
+
+def test_a_stem_at_one_end_of_a_thin_leaf_marks_its_base():
+    """A thin lanceolate leaf seen edge-on looks alike from either end; its stem meets it at
+    the base. Fitted from the stem, its outline misses the photo's by more than the tolerance,
+    and a fit from every base finds the leaf read from its other end, within tolerance but
+    with its tip where the stem is (54 deg off). That reading is refused: the stem's stays,
+    flagged as not converged. Leafgen seed 2125, a tuning seed of
+    ``benchmarks/fit_independent.py``: the case the rule was made from, kept as its guard."""
+    from dataclasses import replace
+
+    from wiltfit.fit._fit import _stem_at_tip
+    from wiltfit.fit import photo_view
+
+    case = leafgen.make_case(2125, view="side")
+    tpl = wiltfit.LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+    v = photo_view(case.photos["side"], px_per_cm=case.px_per_cm["side"], view="side")
+    assert v.base_from_stem  # the stem's contact is the base hint
+    fit = fit_views([v], tpl)
+    L_px = case.truth["length_cm"] * case.px_per_cm["side"]
+    base = np.asarray(fit.pose["base_px"][0])
+    assert np.linalg.norm(base - case.base_px["side"]) <= 0.1 * L_px  # not at the tip
+    assert abs(fit.traits.droop_angle_deg - case.truth["droop_angle_deg"]) <= 5.0
+    if not fit.converged:
+        assert "tip where the stem meets the leaf" in fit.message
+    # the check itself: a stem at the fitted leaf's base is not at its tip; at its tip, it is
+    assert not _stem_at_tip(fit, [v])
+    tip = int(tpl.skeleton.vein_joints(0)[-1])
+    j = np.asarray(fit.joints)
+    s = case.px_per_cm["side"]
+    tip_px = base + s * np.array([j[tip, 0] - j[0, 0], -(j[tip, 2] - j[0, 2])])
+    at_tip = View.orthographic(v.mask, px_per_cm=s, view="side", base=tip_px)
+    assert _stem_at_tip(fit, [replace(at_tip, base_from_stem=True)])
+    assert not _stem_at_tip(fit, [at_tip])  # a base the user gave is no stem

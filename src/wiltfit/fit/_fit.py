@@ -247,10 +247,35 @@ def _fit_pulled(case: _Case, solver, max_steps: int) -> FitResult:
         free = [replace(v, base_known=False, base_from_stem=False) if v.base_from_stem else v for v in views]
         other = _fit_case(replace(case, views=free), solver, max_steps)
         other.steps += res.steps
-        if _free_wins(res, other, _outline_gap(res, views), _outline_gap(other, views)):
+        gap, gap_other = _outline_gap(res, views), _outline_gap(other, views)
+        if _stem_at_tip(other, views):
+            # the other fit is the leaf read from its other end, its tip where the stem meets
+            # it: a stem joins a leaf at its base, so the stem's reading stays
+            res.message = "; ".join(m for m in (res.message, (
+                f"a fit from the other end matches the outline {'as well' if gap_other >= gap else 'better'} "
+                f"({gap_other:.1f} vs {gap:.1f} px), but with its tip where the stem meets the leaf")) if m)
+        elif _free_wins(res, other, gap, gap_other):
             return other
         res.steps = other.steps
     return res
+
+
+def _stem_at_tip(res: FitResult, views) -> bool:
+    """Whether, in a view whose base hint is where a stem met the leaf, ``res``'s leaf tip
+    (the midvein's last joint, projected) lies within ``STEM_AT_TIP`` of the leaf's length of
+    that point."""
+    if res.traits is None or res.template is None:
+        return False
+    tip = int(res.template.skeleton.vein_joints(0)[-1])
+    length = float(res.pose["scale"]) * float(res.template.length_cm)
+    for k, v in enumerate(views):
+        if not (v.base_from_stem and isinstance(v.camera, OrthographicCamera)):
+            continue
+        at = np.asarray(_project(v.camera, jnp.asarray(res.joints[tip : tip + 1], dtype=float)))[0]
+        at = at - np.asarray(_project(v.camera, jnp.zeros((1, 3))))[0] + np.asarray(res.pose["base_px"][k])
+        if np.linalg.norm(at - np.asarray(v.camera.anchor)) <= STEM_AT_TIP * length * float(v.camera.px_per_cm):
+            return True
+    return False
 
 
 def _free_wins(res: FitResult, other: FitResult, gap: float, gap_other: float) -> bool:
@@ -334,6 +359,9 @@ VISIBLE_PX = 1.0
 #: px: a fit from another base, of another shape, replaces the stem's only if its outline
 #: strays less by more than this (:func:`_free_wins`).
 OVERRULE_PX = 4.0
+#: ... and never if its tip lies within this fraction of the leaf's length of where the stem
+#: met the leaf (the leaf read from its other end: a stem joins a leaf at its base).
+STEM_AT_TIP = 0.1
 
 #: deg: a fit by eq. (1) that hangs at least this steeply (chord droop) and is not within
 #: tolerance is fitted again with the joints turning toward a direction this many degrees past

@@ -74,7 +74,7 @@ class View:
         a hint the fit starts from, but leaves for another base when the outline of the leaf
         fitted from it is not within tolerance of the photo's and a leaf from another base
         converges or matches it visibly better (a stem that passes behind the blade meets the
-        silhouette away from the base).
+        silhouette away from the base); never for a leaf whose tip is where the stem met it.
     """
 
     mask: Bool[np.ndarray, "H W"]

@@ -344,6 +344,31 @@ def test_the_secondary_veins_tell_the_tip_of_a_symmetric_leaf(toward_right):
     assert abs(info["vein_slant"]) >= 0.1
 
 
+@pytest.mark.parametrize("veins_toward_stalk", [True, False])
+def test_a_stalk_the_veins_open_toward_is_the_tip(veins_toward_stalk):
+    """A symmetric veined ellipse with one thin parallel-sided stalk at its right end: the stalk
+    is the petiole (the base) unless the secondary veins open toward it, when it is a tip drawn
+    out like a stalk and the base is the other end."""
+    import cv2
+
+    from wiltfit.segmentation import segment_leaf
+
+    img = _veined_ellipse(toward_right=veins_toward_stalk)
+    blade = np.zeros(img.shape[:2], np.uint8)
+    cv2.ellipse(blade, (260, 150), (220, 80), 0.0, 0, 360, 1, -1)
+    img[blade == 0] = 245  # the veins end at the margin
+    cv2.rectangle(img, (476, 146), (515, 154), (40, 140, 40), -1)  # the stalk: 40 x 9 px
+    base, tip, info = find_base_tip(segment_leaf(img), img)
+    if veins_toward_stalk:
+        assert info["rule"] == "veins" and info["overruled"] == "petiole"
+        assert base[0] < 60 and tip[0] > 470
+    else:
+        assert info["rule"] == "petiole" and "overruled" not in info
+        assert base[0] > 470 and tip[0] < 60
+    # on the axis, within 5 % of the length (a rounded end's farthest point wanders)
+    assert abs(base[1] - 150) < 24 and abs(tip[1] - 150) < 24
+
+
 @pytest.mark.parametrize("seed", [1200, 1233])
 def test_base_and_tip_of_independent_scans_that_once_went_wrong(seed):
     """Two of leafgen's scans whose templates were wrong, found by the side-view fits they

@@ -335,7 +335,19 @@ def find_base_tip(
         stalk_end = _petiole_end(mask) if decided is None else None
         if stalk_end is not None:
             info["rule"] = "petiole"
-        elif decided is None and image is not None:
+        if image is not None and info.get("rule") in ("petiole colour", "petiole"):
+            # A stalk or a brown end is the base unless the secondary veins clearly open
+            # toward it: then it is the tip (an acuminate tip drawn out like a stalk, or a tip
+            # darker than the base), and the veins tell the ends.
+            slant = _vein_slant(mask, image, c, d, edt)
+            info["vein_slant"] = slant
+            side = (1.0 if decided == 0 else -1.0) if stalk_end is None else float(np.sign((stalk_end - c) @ d))
+            if slant * side >= _VEIN_OVERRULE:
+                info["overruled"] = info["rule"]
+                decided = 1 if slant > 0 else 0
+                stalk_end = None
+                info["rule"] = "veins"
+        if stalk_end is None and decided is None and image is not None:
             slant = _vein_slant(mask, image, c, d, edt)
             info["vein_slant"] = slant
             if abs(slant) >= _VEIN_SLANT:
@@ -543,6 +555,9 @@ def _petiole_end(mask: np.ndarray):
 
 #: The secondary veins' mean slant (see :func:`_vein_slant`) that decides which end is the tip.
 _VEIN_SLANT = 0.1
+#: ... and the slant toward the end a stalk or a brown end put the base at that makes that end
+#: the tip instead.
+_VEIN_OVERRULE = 0.2
 
 
 def _vein_slant(mask: np.ndarray, image: np.ndarray, c: np.ndarray, d: np.ndarray, edt: np.ndarray) -> float:

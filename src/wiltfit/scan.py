@@ -18,7 +18,8 @@ axis sits in a notch, the base is the bottom of that sinus (cordate and lobed le
 petiole stub shows by its colour, there). Otherwise, of the two ends of the principal axis, the
 base is the end whose thin stalk is straight while the other's curls (a drip tip dried or curled
 into a hook), else the end that is brown or woody while the other is green (a petiole), else the
-end of the leaf's one parallel-sided stalk, else the end the secondary veins open toward is the
+end of the leaf's one parallel-sided stalk (either of these two unless the secondary veins clearly
+open toward that end: then it is the tip), else the end the secondary veins open toward is the
 tip, else the end holding more of the leaf's area (tips are acute or acuminate more often than
 bases). A petiole there (a stalk with parallel sides; the wedge of a cuneate base is blade) is
 cut off and the base put where it met the blade. The tip is the physical end of the blade: the
@@ -236,6 +237,11 @@ def find_base_tip(
        merely paler end (glare, a lesion) do not decide.
     3b. **petiole** — otherwise a leaf with exactly one thin, parallel-sided stalk has its
        base there.
+
+       After 3 or 3b, where the secondary veins clearly open toward the end so chosen
+       (:func:`_vein_slant` at least 0.2 that way), that end is the tip instead (a tip drawn
+       out like a stalk, or darker than the base): ``info["rule"]`` is then ``"veins"`` and
+       ``info["overruled"]`` the rule it overruled.
     3c. **veins** (needs ``image``) — otherwise, if the secondary veins clearly open toward one
        end (:func:`_vein_slant` at least 0.1 either way), that end is the tip.
     4. **blunt** — otherwise the end whose last 25 % holds more of the leaf's area is the base

@@ -389,6 +389,31 @@ def test_base_and_tip_of_independent_scans_that_once_went_wrong(seed):
     assert np.linalg.norm(tip - case.scan_tip_px) <= 0.05 * length
 
 
+def test_a_base_deep_in_a_sinus_that_sees_only_its_corner_gets_the_far_tip():
+    """leafgen seed 2506's cordate scan: its base, on a petiole stub in the sinus, saw no
+    straight line into the blade but to a boundary point 5 px away, which was taken as the tip.
+    The template's midvein was 0.17 cm long, its mesh 1.15 million vertices (spaced by a twelfth
+    of that length), and the fit ran out of memory. The tip is now the far end of the blade, and
+    the template a few hundred vertices."""
+    import leafgen
+
+    import wiltfit
+
+    case = leafgen.make_case(2506, view="side", image_size=(320, 240), px_per_cm=10.0)
+    t = template_from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+    length = np.linalg.norm(case.scan_base_px - case.scan_tip_px)
+    assert np.linalg.norm(t.base_px - case.scan_base_px) <= 0.15 * length
+    assert np.linalg.norm(t.tip_px - case.scan_tip_px) <= 0.15 * length
+    model = wiltfit.LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+    assert 100 < len(model.vertices) < 5000
+
+
+def test_base_and_tip_given_next_to_each_other_are_refused():
+    img, base, tip = _pointed_leaf()
+    with pytest.raises(WiltfitError, match="base and tip are .* px apart on a leaf .* across"):
+        template_from_scan(img, px_per_cm=40.0, base=tuple(base), tip=tuple(base + [0.0, 12.0]))
+
+
 def _pointed_leaf(petiole: bool = False, spike: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A green leaf on white with tapering ends (concave sides: a cuneate base narrowing to a
     point, as on an obovate leaf), and secondaries

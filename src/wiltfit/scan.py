@@ -414,6 +414,11 @@ def find_base_tip(
     base = bcont[int(np.argmin(np.linalg.norm(bcont - base, axis=1)))]
     if info["rule"].startswith("sinus"):
         tip = _visible_tip(bcont, base, 0.5)
+        # a base deep in a narrow sinus or on a stub may see no more than its own corner: the
+        # tip is then the far end along paths inside the blade
+        if float(np.linalg.norm(tip - base)) < _SEEN_REACH * float(np.linalg.norm(bcont - base, axis=1).max()):
+            tip = _far_tip(blade, bcont, base)
+            info["tip_seen"] = False
     elif info["rule"] in ("blunt", "veins"):
         # No petiole, no curl, base and tip told apart by shape or veins alone: the leaf is
         # nearly symmetric, and its tip is where the mirror axis leaves the blade (on a rounded
@@ -443,6 +448,11 @@ _PETIOLE_FILL = 0.7
 #: A tip where the mirror axis leaves the blade is taken if it is at least this fraction of the
 #: blade's greatest reach from the base.
 _AXIS_EXIT_REACH = 0.85
+#: ... and the farthest point a sinus's base sees in a straight line if it is at least this
+#: fraction of it.
+_SEEN_REACH = 0.5
+#: Base and tip (found or given) at least this fraction of the blade's greatest extent apart.
+_MIN_BASE_TIP = 0.2
 
 #: How far (a fraction of the base-tip distance) from a tip found where the mirror axis leaves
 #: the blade, or farthest from the base along paths inside it, its apex is looked for.
@@ -1079,6 +1089,12 @@ def template_from_scan(
     it = int(np.argmin(np.linalg.norm(cont - tip, axis=1)))
     if ib == it or np.linalg.norm(cont[it] - cont[ib]) < 2.0:
         raise WiltfitError("base and tip fall on the same point of the leaf boundary")
+    apart, across = float(np.linalg.norm(cont[it] - cont[ib])), float(np.linalg.norm(np.ptp(cont, axis=0)))
+    if apart < _MIN_BASE_TIP * across:
+        raise WiltfitError(
+            f"base and tip are {apart:.0f} px apart on a leaf {across:.0f} px across: "
+            "give the leaf's base and tip pixels (base=, tip=; --template-base, --template-tip)"
+        )
     outline, base_px, tip_px = _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name, blade)
 
     vkw: dict = {}

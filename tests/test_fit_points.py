@@ -248,3 +248,36 @@ def test_only_a_clouds_side_veins_may_fold_up():
     side = np.concatenate([v[1:] for v in lay.veins[1:]])
     assert np.all(cloud[mid] == 0.0) and np.all(cloud[side] == FOLD_UP)
 
+
+
+def _disc_with_stem(stem: bool, seed: int = 0):
+    """A flat oval blade 10 cm long (points in z = 0, 1 mm noise) with, optionally, a stem: a
+    cylinder 0.1 cm in radius from under the point (2, 0, 0) 6 cm down and back, as a broad
+    leaf's stem passes under its blade."""
+    rng = np.random.default_rng(seed)
+    n = 12000
+    u = rng.uniform(-1, 1, (3 * n, 2))
+    u = u[np.sum(u**2, axis=1) <= 1][:n]
+    blade = np.column_stack([5.0 + 5.0 * u[:, 0], 4.0 * u[:, 1], np.zeros(len(u))])
+    parts = [blade]
+    if stem:
+        d = np.array([-math.sin(0.3), 0.0, -math.cos(0.3)])
+        t = rng.uniform(0.0, 6.0, 800)
+        ph = rng.uniform(0.0, 2 * math.pi, 800)
+        e1, e2 = np.array([0.0, 1.0, 0.0]), np.cross(d, [0.0, 1.0, 0.0])
+        parts.append(np.array([2.0, 0.0, 0.0]) + t[:, None] * d + 0.1 * (np.cos(ph)[:, None] * e1 + np.sin(ph)[:, None] * e2))
+    pts = np.concatenate(parts)
+    return pts + rng.normal(0.0, 0.1, pts.shape)
+
+
+def test_stem_junctions_find_where_a_stem_meets_the_blade_and_nothing_without_one():
+    from wiltfit.fit._points import _base_candidates, stem_junctions
+
+    pts = _disc_with_stem(stem=True)
+    found = stem_junctions(pts, 10.0)
+    assert len(found) >= 1
+    assert min(np.linalg.norm(p - [2.0, 0.0, 0.0]) for p in found) < 1.0  # a tenth of the length
+    # under the blade's middle, the centreline's ends miss it: the junction is a candidate of its own
+    ends = _base_candidates(pts, None, 10.0)
+    assert any(e == 2 and np.linalg.norm(p - [2.0, 0.0, 0.0]) < 1.0 for e, p in ends)
+    assert stem_junctions(_disc_with_stem(stem=False), 10.0) == []

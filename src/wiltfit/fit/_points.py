@@ -139,7 +139,10 @@ STEM_RADIUS = 0.1
 def _base_candidates(xyz: np.ndarray, base, length_cm: float) -> list[tuple[int, np.ndarray]]:
     """``(end, point)`` pairs where the base may be: a given base (end 0), else, from each end
     of the cloud's centreline (end 0 and 1), the end itself and where the centreline first
-    enters the blade (a stem or petiole beyond the blade is thin: few points near it)."""
+    enters the blade (a stem or petiole beyond the blade is thin: few points near it), and
+    where each stem the cloud shows meets the blade, far from those (end 2,
+    :func:`stem_junctions`: a broad leaf's centreline runs from lobe to lobe, and its stem
+    passes under the blade)."""
     from scipy.spatial import cKDTree
 
     if base is not None:
@@ -154,7 +157,75 @@ def _base_candidates(xyz: np.ndarray, base, length_cm: float) -> list[tuple[int,
         first = order[np.argmax(wide[order])] if wide.any() else order[0]
         if first != order[0]:
             out.append((end, path[first]))
+    # a stem's junction, unless the centreline already has a candidate near it
+    for p in stem_junctions(xyz, length_cm):
+        if min(float(np.linalg.norm(p - q)) for _, q in out) > STEM_NEW * length_cm:
+            out.append((2, p))
     return out
+
+
+#: A stem: points whose neighbourhood (within ``STEM_NEIGHBOURS`` of the leaf's length) is a
+#: line, its second principal spread under ``STEM_LINE`` of its first (a blade's is a disc,
+#: about 1; its margin's a half disc, about 0.5) ...
+STEM_NEIGHBOURS = 0.1
+STEM_LINE = 0.35
+#: ... in a connected run at least this fraction of the leaf's length across; at most
+#: ``STEM_RUNS`` of them (the most points) are taken.
+STEM_RUN = 0.1
+STEM_RUNS = 2
+#: A stem's junction is a base candidate of its own where no centreline candidate is within
+#: this fraction of the leaf's length of it.
+STEM_NEW = 0.2
+
+
+def stem_junctions(xyz: np.ndarray, length_cm: float, n: int = 1500) -> list[np.ndarray]:
+    """Where each stem (or petiole) the cloud shows meets the blade, (3,) cm: a run of points
+    whose neighbourhoods are lines (``STEM_LINE``), followed along its axis from its end among
+    the blade's points to the first of them. Empty when the cloud shows no stem."""
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    from ..residual import even_subset
+
+    L = float(length_cm)
+    sub = xyz[even_subset(xyz, n)] if len(xyz) > n else xyz
+    tree = cKDTree(xyz)
+    line = np.zeros(len(sub), dtype=bool)
+    for i, nb in enumerate(tree.query_ball_point(sub, STEM_NEIGHBOURS * L)):
+        if len(nb) < 5:
+            continue
+        q = xyz[nb]
+        ev = np.linalg.eigvalsh(np.cov((q - q.mean(axis=0)).T))
+        line[i] = ev[1] < STEM_LINE**2 * max(float(ev[2]), 1e-30)
+    if line.sum() < 5 or (~line).sum() < 5:
+        return []
+    thin, blade = sub[line], sub[~line]
+    tt = cKDTree(thin)
+    nc, lab = connected_components(tt.sparse_distance_matrix(tt, 0.05 * L), directed=False)
+    bt = cKDTree(blade)
+    runs = []
+    for c in range(nc):
+        p = thin[lab == c]
+        if len(p) < 5 or float(np.linalg.norm(np.ptp(p, axis=0))) < STEM_RUN * L:
+            continue
+        c0 = p.mean(axis=0)
+        ax = np.linalg.eigh(np.cov((p - c0).T))[1][:, -1]
+        s = (p - c0) @ ax
+        ends, dirs = (p[int(np.argmax(s))], p[int(np.argmin(s))]), (ax, -ax)
+        # the end among the blade's points (the other is the stem's free end)
+        k = int(np.argmax([len(bt.query_ball_point(e, STEM_NEIGHBOURS * L)) for e in ends]))
+        rel = blade - ends[k]
+        along = rel @ dirs[k]
+        perp = np.linalg.norm(rel - along[:, None] * dirs[k], axis=1)
+        on = (along > -0.02 * L) & (along < 0.2 * L) & (perp < 0.05 * L)
+        if on.any():  # the first of the blade's points on the stem's line
+            a = along[on]
+            junction = blade[on][a <= a.min() + 0.03 * L].mean(axis=0)
+        else:
+            junction = blade[int(np.argmin(np.linalg.norm(rel, axis=1)))]
+        runs.append((len(p), junction))
+    runs.sort(key=lambda r: -r[0])
+    return [j for _, j in runs[:STEM_RUNS]]
 
 
 def _starts(xyz, base_list, lay, template, anchor):

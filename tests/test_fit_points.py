@@ -181,10 +181,10 @@ def test_independent_clouds_give_finite_traits_near_the_truth(held_out):
     assert np.median(d) <= 10.0, d
 
 
-@pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 5200-5229 "
-                   "(held out) measured droop |error| median 1.3 deg, p90 6.4 deg, max 51 deg; tip drop median 1.9 % "
-                   "of the length; vein droop median 4.4 deg; RMS 2.1x the noise (median), 8.7x (max); on 5000-5029 "
-                   "droop median 0.66 deg, max 10.3 deg, vein median 2.6 deg, RMS 2.0x (median)",
+@pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 5500-5529 "
+                   "(held out) measured droop |error| median 1.0 deg, p90 7.1 deg, max 98 deg; tip drop median 2.1 % "
+                   "of the length; vein droop median 3.6 deg; RMS 2.5x the noise (median), 12.1x (max); on 5200-5229 "
+                   "droop median 1.3 deg, max 51 deg, vein median 4.4 deg, RMS 2.1x (median)",
                    strict=False)
 def test_independent_clouds_meet_the_targets(held_out):
     d = np.abs([r["droop_err_deg"] for r in held_out])

@@ -189,14 +189,17 @@ def stem_junctions(xyz: np.ndarray, length_cm: float, n: int = 1500) -> list[np.
 
     L = float(length_cm)
     sub = xyz[even_subset(xyz, n)] if len(xyz) > n else xyz
-    tree = cKDTree(xyz)
-    line = np.zeros(len(sub), dtype=bool)
-    for i, nb in enumerate(tree.query_ball_point(sub, STEM_NEIGHBOURS * L)):
-        if len(nb) < 5:
-            continue
-        q = xyz[nb]
-        ev = np.linalg.eigvalsh(np.cov((q - q.mean(axis=0)).T))
-        line[i] = ev[1] < STEM_LINE**2 * max(float(ev[2]), 1e-30)
+    # each point's neighbourhood among (a denser even subset of) the cloud, its covariance at once
+    dense = xyz[even_subset(xyz, 4 * n)] if len(xyz) > 4 * n else xyz
+    nbs = cKDTree(dense).query_ball_point(sub, STEM_NEIGHBOURS * L)
+    count = np.array([len(nb) for nb in nbs])
+    idx = np.concatenate(nbs).astype(int)
+    starts = np.concatenate([[0], np.cumsum(count)[:-1]])
+    q = dense[idx]
+    m = np.add.reduceat(q, starts, axis=0) / count[:, None]
+    qq = np.add.reduceat(q[:, :, None] * q[:, None, :], starts, axis=0) / count[:, None, None]
+    ev = np.linalg.eigvalsh(qq - m[:, :, None] * m[:, None, :])
+    line = (count >= 5) & (ev[:, 1] < STEM_LINE**2 * np.maximum(ev[:, 2], 1e-30))
     if line.sum() < 5 or (~line).sum() < 5:
         return []
     thin, blade = sub[line], sub[~line]

@@ -182,8 +182,8 @@ def test_independent_clouds_give_finite_traits_near_the_truth(held_out):
 
 
 @pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 5500-5529 "
-                   "(held out) measured droop |error| median 1.0 deg, p90 7.1 deg, max 98 deg; tip drop median 2.1 % "
-                   "of the length; vein droop median 3.6 deg; RMS 2.5x the noise (median), 12.1x (max); on 5200-5229 "
+                   "(held out) measured droop |error| median 1.0 deg, p90 9.4 deg, max 98 deg; tip drop median 2.0 % "
+                   "of the length; vein droop median 4.5 deg; RMS 2.4x the noise (median), 12.1x (max); on 5200-5229 "
                    "droop median 1.3 deg, max 51 deg, vein median 4.4 deg, RMS 2.1x (median)",
                    strict=False)
 def test_independent_clouds_meet_the_targets(held_out):

@@ -226,3 +226,21 @@ def test_from_scan_uvs_land_on_the_leaf_in_a_rendered_scan():
     v = np.clip(np.round((1 - uv[:, 1]) * H - 0.5).astype(int), 0, H - 1)
     assert binary_dilation(mask, iterations=2)[v, u].all()
     assert m.flat_area_cm2 == pytest.approx(src.flat_area_cm2, rel=0.05)
+
+
+def test_an_outline_whose_midvein_is_tiny_for_its_blade_is_refused_not_meshed_into_millions():
+    """The default mesh is spaced by a twelfth of the midvein: a blade around a midvein 0.2 cm
+    long (base and tip found or given next to each other) is refused with a message; a spacing
+    given by the user is the user's choice."""
+    from wiltfit.outline import Outline
+
+    t = np.linspace(0.0, np.pi, 40)
+    left = np.column_stack([-2.0 * np.sin(t) + 0.1 * (1.0 - np.cos(t)), 3.0 * np.sin(t)])
+    left[0], left[-1] = (0.0, 0.0), (0.2, 0.0)
+    o = Outline(left=left, right=left * [1.0, -1.0], midvein=np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0]]))
+    o.validate()
+    with pytest.raises(WiltfitError, match="midvein is 0.2 cm long for a blade of"):
+        LeafModel.from_outline(o)
+    m = LeafModel.from_outline(o, spacing_cm=0.3)
+    assert 10 < len(m.vertices) < 1000
+    assert len(LeafModel.from_outline(preset("cucumber", length_cm=10.0)).vertices) < 1000

@@ -47,6 +47,10 @@ PRESET_MODELS: dict[str, dict] = {
 }
 
 
+#: A blade's area is at most this multiple of its midvein's length squared (leaves: 0.1-1.5).
+MAX_AREA_PER_LENGTH2 = 10.0
+
+
 class LeafModel:
     """A leaf ready to wilt: outline, flat mesh with UVs, venation skeleton, binding.
 
@@ -165,6 +169,13 @@ class LeafModel:
         if not isinstance(outline, Outline):
             raise WiltfitError(f"outline must be an Outline; got {type(outline).__name__}")
         outline.validate()
+        if spacing_cm is None and outline.area > MAX_AREA_PER_LENGTH2 * outline.length**2:
+            # the default mesh is spaced by a twelfth of the midvein: a midvein this short for its
+            # blade (base and tip found or given next to each other) would mesh into millions
+            raise WiltfitError(
+                f"the outline's midvein is {outline.length:.3g} cm long for a blade of {outline.area:.3g} cm²: "
+                "are its base and tip right? (or give spacing_cm)"
+            )
         kw = dict(venation_kw or {})
         if isinstance(venation, Skeleton):
             if kw:

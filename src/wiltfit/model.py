@@ -47,7 +47,8 @@ PRESET_MODELS: dict[str, dict] = {
 }
 
 
-#: A blade's area is at most this multiple of its midvein's length squared (leaves: 0.1-1.5).
+#: A blade's area is at most this multiple of its midvein's length squared (the templates of 39
+#: leafgen scans: 0.10-1.08; the presets 0.54-0.72).
 MAX_AREA_PER_LENGTH2 = 10.0
 
 

@@ -418,7 +418,6 @@ def find_base_tip(
         # tip is then the far end along paths inside the blade
         if float(np.linalg.norm(tip - base)) < _SEEN_REACH * float(np.linalg.norm(bcont - base, axis=1).max()):
             tip = _far_tip(blade, bcont, base)
-            info["tip_seen"] = False
     elif info["rule"] in ("blunt", "veins"):
         # No petiole, no curl, base and tip told apart by shape or veins alone: the leaf is
         # nearly symmetric, and its tip is where the mirror axis leaves the blade (on a rounded

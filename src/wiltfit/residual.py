@@ -213,23 +213,27 @@ def triangle_distance(samples, tri):
 
 def _triangle_distance2(samples, tri):
     """``(squared distance to the triangle's boundary, inside)`` of points and triangles: the
-    ranking of :func:`triangle_distance` without its square roots."""
-    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
-    area = (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
+    ranking of :func:`triangle_distance` without its square roots.
+
+    Computed on each coordinate as an array of its own (``x`` and ``y`` planes): on a CPU, the
+    same arithmetic on ``(..., 2)`` arrays, reduced over their last axis, is several times
+    slower."""
+    sx, sy = samples[..., 0], samples[..., 1]
+    ax, ay, bx, by, cx, cy = (tri[..., i, d] for i in range(3) for d in range(2))
+    area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
     sgn = jnp.where(area >= 0, 1.0, -1.0)
 
-    def seg(p, q):
-        e = q - p
-        w = samples - p
-        ee = jnp.sum(e * e, axis=-1)
-        s = jnp.clip(jnp.sum(w * e, axis=-1) / jnp.maximum(ee, 1e-12), 0.0, 1.0)
-        r = w - s[..., None] * e
-        side = sgn * (e[..., 0] * w[..., 1] - e[..., 1] * w[..., 0])  # > 0 on the inner side
-        return jnp.sum(r * r, axis=-1), side
+    def seg(px, py, qx, qy):
+        ex, ey = qx - px, qy - py
+        wx, wy = sx - px, sy - py
+        s = jnp.clip((wx * ex + wy * ey) / jnp.maximum(ex * ex + ey * ey, 1e-12), 0.0, 1.0)
+        rx, ry = wx - s * ex, wy - s * ey
+        side = sgn * (ex * wy - ey * wx)  # > 0 on the inner side
+        return rx * rx + ry * ry, side
 
-    d1, s1 = seg(a, b)
-    d2, s2 = seg(b, c)
-    d3, s3 = seg(c, a)
+    d1, s1 = seg(ax, ay, bx, by)
+    d2, s2 = seg(bx, by, cx, cy)
+    d3, s3 = seg(cx, cy, ax, ay)
     inside = (s1 > 0) & (s2 > 0) & (s3 > 0) & (jnp.abs(area) > 1e-9)
     return jnp.minimum(jnp.minimum(d1, d2), d3), inside
 
@@ -450,24 +454,36 @@ def point_triangle_distance(points, tri):
 
 
 def _point_triangle_distance2(p, tri):
-    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
-    n = jnp.cross(b - a, c - a)
-    nn = jnp.sum(n * n, axis=-1)
-    h = jnp.sum((p - a) * n, axis=-1)
+    """Squared :func:`point_triangle_distance`, on each coordinate as an array of its own (as
+    :func:`_triangle_distance2`)."""
+    P = tuple(p[..., d] for d in range(3))
+    A, B, C = (tuple(tri[..., i, d] for d in range(3)) for i in range(3))
+
+    def sub(u, v):
+        return tuple(x - y for x, y in zip(u, v))
+
+    def dot(u, v):
+        return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+    def cross(u, v):
+        return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+    n = cross(sub(B, A), sub(C, A))
+    nn = dot(n, n)
+    h = dot(sub(P, A), n)
 
     def side(u, v):  # > 0 where p projects on the inner side of edge u -> v
-        return jnp.sum(jnp.cross(v - u, p - u) * n, axis=-1)
+        return dot(cross(sub(v, u), sub(P, u)), n)
 
-    inside = (side(a, b) >= 0) & (side(b, c) >= 0) & (side(c, a) >= 0) & (nn > 1e-18)
+    inside = (side(A, B) >= 0) & (side(B, C) >= 0) & (side(C, A) >= 0) & (nn > 1e-18)
 
     def seg(u, v):
-        e = v - u
-        w = p - u
-        s = jnp.clip(jnp.sum(w * e, axis=-1) / jnp.maximum(jnp.sum(e * e, axis=-1), 1e-18), 0.0, 1.0)
-        r = w - s[..., None] * e
-        return jnp.sum(r * r, axis=-1)
+        e, w = sub(v, u), sub(P, u)
+        s = jnp.clip(dot(w, e) / jnp.maximum(dot(e, e), 1e-18), 0.0, 1.0)
+        r = tuple(wi - s * ei for wi, ei in zip(w, e))
+        return dot(r, r)
 
-    edge = jnp.minimum(jnp.minimum(seg(a, b), seg(b, c)), seg(c, a))
+    edge = jnp.minimum(jnp.minimum(seg(A, B), seg(B, C)), seg(C, A))
     return jnp.where(inside, h * h / jnp.maximum(nn, 1e-18), edge)
 
 

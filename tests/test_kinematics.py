@@ -104,6 +104,31 @@ def test_jacfwd_equals_central_finite_differences(rng):
     np.testing.assert_allclose(Jrev, J, atol=1e-10)
 
 
+def test_traced_tree_derivatives_in_t_down_and_rest_equal_finite_differences(rng):
+    # a traced tree is differentiated through its own Jacobian in t and down (a custom rule)
+    rest, parent = random_tree(rng, 12)
+    t = rng.uniform(0.1, 0.9, 12)
+    down = np.array([0.2, -0.1, -1.0]) / np.linalg.norm([0.2, -0.1, -1.0])
+    flat = jax.jit(lambda rest, t, down, parent: jnp.concatenate([x.ravel() for x in wiltfit.pose(rest, parent, t, down=down)]))
+
+    def f(rest, t, down):
+        return flat(rest, t, down, parent)  # parent an argument of the jitted function: traced
+
+    args = [rest, t, down]
+    for k in range(3):
+        J = np.asarray(jax.jacfwd(f, argnums=k)(*args)).reshape(-1, args[k].size)
+        Jrev = np.asarray(jax.jacrev(f, argnums=k)(*args)).reshape(-1, args[k].size)
+        Jfd = np.zeros_like(J)
+        for i in range(args[k].size):
+            e = np.zeros(args[k].size)
+            e[i] = 1e-6
+            hi = [a if j != k else a + e.reshape(a.shape) for j, a in enumerate(args)]
+            lo = [a if j != k else a - e.reshape(a.shape) for j, a in enumerate(args)]
+            Jfd[:, i] = (np.asarray(f(*hi)) - np.asarray(f(*lo))) / 2e-6
+        np.testing.assert_allclose(J, Jfd, atol=1e-6)
+        np.testing.assert_allclose(Jrev, J, atol=1e-10)
+
+
 def test_vmap_equals_a_python_loop(rng):
     rest, parent = random_tree(rng, 12)
     T = rng.uniform(0, 1, (6, 12))

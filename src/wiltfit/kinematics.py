@@ -284,15 +284,18 @@ def _pose_scan_jvp(primals, tangents):
 
     rest, parent, t, d = primals
     d_rest, _, dt, dd = tangents
-    out = _pose_scan_plain(rest, parent, t, d)
-    tan = [jnp.zeros_like(x) for x in out]
-    wrt = [(k, x) for k, x in ((2, dt), (3, dd)) if not isinstance(x, SymbolicZero)]
+    wrt = [(k, x) for k, x in ((0, dt), (1, dd)) if not isinstance(x, SymbolicZero)]
     if wrt:
-        f = lambda *a: _pose_scan_plain(rest, parent, *a)  # noqa: E731
-        jac = jax.jacfwd(f, argnums=tuple(k - 2 for k, _ in wrt))(t, d)
-        for o, jo in enumerate(jac):
-            for (_, x), j in zip(wrt, jo):
-                tan[o] = tan[o] + jnp.tensordot(j, x, axes=x.ndim)
+
+        def f(*a):  # the pose, and the pose again as the primal (one pass for both)
+            o = _pose_scan_plain(rest, parent, *a)
+            return o, o
+
+        jac, out = jax.jacfwd(f, argnums=tuple(k for k, _ in wrt), has_aux=True)(t, d)
+        tan = [sum(jnp.tensordot(j, x, axes=x.ndim) for (_, x), j in zip(wrt, jo)) for jo in jac]
+    else:
+        out = _pose_scan_plain(rest, parent, t, d)
+        tan = [jnp.zeros_like(x) for x in out]
     if not isinstance(d_rest, SymbolicZero):  # the rest joints: data in a fit, pushed forward when not
         _, tr = jax.jvp(lambda r: _pose_scan_plain(r, parent, t, d), (rest,), (d_rest,))
         tan = [a + b for a, b in zip(tan, tr)]

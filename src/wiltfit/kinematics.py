@@ -274,8 +274,8 @@ def _pose_scan(rest, parent, t, d):
     joint's correction) through the pose; the scan, a small step per joint, costs about the
     same per tangent. Its Jacobian in ``t`` and ``d`` alone (``n + 3`` tangents) is computed
     once instead, and every tangent is then a matrix product: the same derivatives, and the
-    fit's solve program (32 joints) compiles in 26 s instead of 35 s and runs a few percent
-    faster."""
+    fit's solve program (32 joints) compiles in 25-27 s instead of 29-35 s (three runs) and
+    runs a few percent faster."""
     return _pose_scan_plain(rest, parent, t, d)
 
 

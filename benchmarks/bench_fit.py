@@ -89,13 +89,15 @@ def _side_by_side(seeds, size, px_per_cm, baseline: str) -> None:
                 procs[name].stdin.write(f"{seed}\n")
                 procs[name].stdin.flush()
                 out[name] = json.loads(procs[name].stdout.readline())
-            first = {k: tuple(map(tuple, out[k]["bucket"])) not in seen[k] for k in codes}
+            buckets = {k: tuple(map(tuple, out[k]["bucket"])) for k in codes}
+            compiled = any(buckets[k] not in seen[k] for k in codes)
             for k in codes:
-                seen[k].add(tuple(map(tuple, out[k]["bucket"])))
+                seen[k].add(buckets[k])
             a, b = out["this code"], out["baseline"]
-            note = "compiled" if any(first.values()) else f"baseline/this {b['seconds'] / a['seconds']:.2f}"
-            if not any(first.values()):
+            note = "compiled"
+            if not compiled:
                 ratios.append(b["seconds"] / a["seconds"])
+                note = f"baseline/this {ratios[-1]:.2f}"
             print(f"seed {seed}: this code {a['seconds']:6.2f} s ({a['steps']} steps, droop {a['droop']:.2f}), "
                   f"baseline {b['seconds']:6.2f} s ({b['steps']} steps, droop {b['droop']:.2f})  {note}", flush=True)
     finally:

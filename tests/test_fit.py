@@ -322,6 +322,33 @@ def test_a_traced_step_budget_stops_where_a_static_max_steps_does(budget):
         assert result == optx.RESULTS.successful and np.allclose(np.asarray(value), [1.0, 1.0])
 
 
+@pytest.mark.parametrize("budget", [1, 3, 8, 100])
+def test_the_gram_descent_takes_optimistix_levenberg_marquardts_steps(budget):
+    """The fit's LM (JᵀJ formed once per accepted point) against optimistix's own with the same
+    normal equations: the same iterates, steps and outcome, on a problem with rejected steps."""
+    import lineax as lx
+    import optimistix as optx
+
+    from wiltfit.fit._objective import GramLevenbergMarquardt
+
+    def fn(y, args):
+        return jnp.stack([10.0 * (y[1] - y[0] ** 2), 1.0 - y[0], 0.3 * jnp.sin(y[2]) + y[0] * y[2], y[2] - 0.1])
+
+    y0 = jnp.array([-1.2, 1.0, 2.0])
+    ref = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8, linear_solver=lx.Normal(lx.Cholesky())),
+                             y0, max_steps=budget, throw=False)
+    got = optx.least_squares(fn, GramLevenbergMarquardt(rtol=1e-8, atol=1e-8), y0, max_steps=budget, throw=False)
+    assert int(got.stats["num_steps"]) == int(ref.stats["num_steps"])
+    assert got.result == ref.result
+    np.testing.assert_allclose(np.asarray(got.value), np.asarray(ref.value), rtol=0, atol=1e-10)
+    if budget == 100:  # converged, to a stationary point of the cost
+        import jax
+
+        assert got.result == optx.RESULTS.successful
+        grad = jax.grad(lambda y: 0.5 * jnp.sum(fn(y, None) ** 2))(got.value)
+        assert float(jnp.max(jnp.abs(grad))) < 1e-6
+
+
 def test_the_mirror_check_finds_a_preset_symmetric_and_a_skewed_leaf_not():
     from wiltfit.fit._template import _mirror_symmetric
 

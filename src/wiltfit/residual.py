@@ -433,7 +433,11 @@ def even_subset(xyz: np.ndarray, k: int, *, seed: int = 0) -> np.ndarray:
     side = math.sqrt(a * b / k)
     for _ in range(8):
         cell = np.floor((xyz - lo) / side).astype(np.int64)
-        _, first = np.unique(cell, axis=0, return_index=True)
+        # one integer per cell, in the cells' lexicographic order: np.unique's rows (axis=0)
+        # in the same order, several times faster
+        span = cell.max(axis=0) + 1
+        key = (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2]
+        _, first = np.unique(key, return_index=True)
         if len(first) >= k:
             break
         side *= 0.8

@@ -211,12 +211,68 @@ def _loss(y, args):
     return jnp.sum(r * r)
 
 
+class _GramState(eqx.Module):
+    gram: Array  # J^T J at the last accepted point
+    grad: Array  # J^T r there
+
+
+class GramDampedNewton(optx.AbstractDescent):
+    """optimistix's damped Newton (Levenberg–Marquardt) descent, ``-(JᵀJ + λI)⁻¹ Jᵀr`` with
+    ``λ = 1 / step_size``, for a flat parameter vector, with ``JᵀJ`` and ``Jᵀr`` formed once
+    per accepted point.
+
+    ``optx.DampedNewtonDescent`` with ``lx.Normal(lx.Cholesky())`` solves the same normal
+    equations, but materialises the Jacobian (one forward pass per parameter) in every step,
+    also in each step the trust region rejects, at the same point as the step before. Here
+    that happens in :meth:`query`, which optimistix calls for accepted steps only; a rejected
+    step re-solves the small ``(p, p)`` system with a larger damping."""
+
+    def init(self, y, f_info_struct):
+        del f_info_struct
+        return _GramState(jnp.zeros((y.size, y.size), y.dtype), jnp.zeros_like(y))
+
+    def query(self, y, f_info, state):
+        del state
+        eye = jnp.eye(y.size, dtype=y.dtype)
+        J = jax.vmap(f_info.jac.mv, out_axes=1)(eye)  # (m, p): one pass per parameter
+        return _GramState(J.T @ J, J.T @ f_info.residual)
+
+    def step(self, step_size, state):
+        # as optimistix's damped_newton_step: a step size of ~0 is an infinite damping
+        pred = step_size > jnp.finfo(step_size.dtype).eps
+        lm = jnp.where(pred, 1.0 / jnp.where(pred, step_size, 1.0), jnp.finfo(step_size.dtype).max)
+        A = state.gram + lm * jnp.eye(state.gram.shape[0], dtype=state.gram.dtype)
+        x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A), state.grad)
+        return -x, optx.RESULTS.successful
+
+
+class GramLevenbergMarquardt(optx.AbstractGaussNewton):
+    """``optx.LevenbergMarquardt`` (its trust region and termination) with
+    :class:`GramDampedNewton` as the descent."""
+
+    rtol: float
+    atol: float
+    norm: object
+    descent: GramDampedNewton
+    search: optx.ClassicalTrustRegion
+    verbose: object
+
+    def __init__(self, rtol: float, atol: float, norm=optx.max_norm):
+        self.rtol, self.atol, self.norm = rtol, atol, norm
+        self.descent = GramDampedNewton()
+        self.search = optx.ClassicalTrustRegion()
+        self.verbose = _silent
+
+
+def _silent(**kwargs) -> None:
+    """optimistix's ``verbose`` that prints nothing."""
+
+
 _SOLVERS = {
     # The damped normal equations (SPD for any damping > 0) by Cholesky: half the time per
-    # step of a QR of the tall damped Jacobian, same iterates here.
-    "levenberg-marquardt": lambda rtol, atol: optx.LevenbergMarquardt(
-        rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky())
-    ),
+    # step of a QR of the tall damped Jacobian, same iterates here; the Jacobian's product
+    # formed once per accepted step (GramDampedNewton).
+    "levenberg-marquardt": lambda rtol, atol: GramLevenbergMarquardt(rtol=rtol, atol=atol),
     "dogleg": lambda rtol, atol: optx.Dogleg(rtol=rtol, atol=atol),
     "gauss-newton": lambda rtol, atol: optx.GaussNewton(rtol=rtol, atol=atol),
     "bfgs": lambda rtol, atol: optx.BFGS(rtol=rtol, atol=atol),
@@ -314,7 +370,12 @@ def _solve_program(solver, name, rtol, atol, cap: int):
         J_y = jax.jacfwd(lambda yy: residual(yy * col, a))(y)
         return y, code, sol.stats["num_steps"], jnp.sum(r * r), r, J_y
 
-    prog = jax.jit(jax.vmap(solve, in_axes=(0, None, None)))
+    def solve_each(Y0, args, budget):
+        # one start after another (lax.map), not vmap: under vmap each of the solver's
+        # conditionals (a rejected step, termination) runs both of its branches
+        return jax.lax.map(lambda y0: solve(y0, args, budget), Y0)
+
+    prog = jax.jit(solve_each)
     if name is not None:  # a named setting: kept on disk for later processes
         prog = Persistent(prog, f"solve-{name}-cap{cap}-{rtol}-{atol}")
     _SOLVE_PROGRAMS[key] = prog

@@ -149,7 +149,7 @@ def _base_candidates(xyz: np.ndarray, base, length_cm: float) -> list[tuple[int,
         return [(0, np.asarray(base, dtype=float))]
     path = centreline(xyz)
     tree = cKDTree(xyz)
-    count = np.array([len(x) for x in tree.query_ball_point(path, STEM_RADIUS * length_cm)])
+    count = np.asarray(tree.query_ball_point(path, STEM_RADIUS * length_cm, return_length=True))
     wide = count >= STEM_WIDTH * np.percentile(count, 75)
     out = []
     for end, order in enumerate((np.arange(len(path)), np.arange(len(path))[::-1])):
@@ -182,6 +182,7 @@ def stem_junctions(xyz: np.ndarray, length_cm: float, n: int = 1500) -> list[np.
     """Where each stem (or petiole) the cloud shows meets the blade, (3,) cm: a run of points
     whose neighbourhoods are lines (``STEM_LINE``), followed along its axis from its end among
     the blade's points to the first of them. Empty when the cloud shows no stem."""
+    from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
@@ -189,22 +190,25 @@ def stem_junctions(xyz: np.ndarray, length_cm: float, n: int = 1500) -> list[np.
 
     L = float(length_cm)
     sub = xyz[even_subset(xyz, n)] if len(xyz) > n else xyz
-    # each point's neighbourhood among (a denser even subset of) the cloud, its covariance at once
+    # each point's neighbourhood among (a denser even subset of) the cloud, its covariance at
+    # once: the sums of the neighbours' coordinates and of their products, as one sparse
+    # product of the (point, neighbour) pairs with each neighbour's values
     dense = xyz[even_subset(xyz, 4 * n)] if len(xyz) > 4 * n else xyz
-    nbs = cKDTree(dense).query_ball_point(sub, STEM_NEIGHBOURS * L)
-    count = np.array([len(nb) for nb in nbs])
-    idx = np.concatenate(nbs).astype(int)
-    starts = np.concatenate([[0], np.cumsum(count)[:-1]])
-    q = dense[idx]
-    m = np.add.reduceat(q, starts, axis=0) / count[:, None]
-    qq = np.add.reduceat(q[:, :, None] * q[:, None, :], starts, axis=0) / count[:, None, None]
+    pairs = cKDTree(sub).sparse_distance_matrix(cKDTree(dense), STEM_NEIGHBOURS * L, output_type="ndarray")
+    near = coo_matrix((np.ones(len(pairs)), (pairs["i"], pairs["j"])), shape=(len(sub), len(dense))).tocsr()
+    count = np.bincount(pairs["i"], minlength=len(sub))
+    per = np.maximum(count, 1)
+    m = (near @ dense) / per[:, None]
+    qq = (near @ (dense[:, :, None] * dense[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3) / per[:, None, None]
     ev = np.linalg.eigvalsh(qq - m[:, :, None] * m[:, None, :])
     line = (count >= 5) & (ev[:, 1] < STEM_LINE**2 * np.maximum(ev[:, 2], 1e-30))
     if line.sum() < 5 or (~line).sum() < 5:
         return []
     thin, blade = sub[line], sub[~line]
-    tt = cKDTree(thin)
-    nc, lab = connected_components(tt.sparse_distance_matrix(tt, 0.05 * L), directed=False)
+    ij = cKDTree(thin).query_pairs(0.05 * L, output_type="ndarray")
+    nc, lab = connected_components(
+        coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(len(thin), len(thin))), directed=False
+    )
     bt = cKDTree(blade)
     runs = []
     for c in range(nc):

@@ -40,13 +40,15 @@ def t_of_z(z, t_up, xp=None):
 
         return jax.nn.sigmoid(z) - t_up * jax.nn.sigmoid(-z - UP_SHIFT)
     sig = lambda x: 1.0 / (1.0 + xp.exp(-x))  # noqa: E731
-    return sig(z) - t_up * sig(-z - UP_SHIFT)
+    with np.errstate(over="ignore"):  # exp(-x) = inf far out: the sigmoid is 0 there, exactly
+        return sig(z) - t_up * sig(-z - UP_SHIFT)
 
 
 def dt_dz(z, t_up) -> np.ndarray:
     """``d t / d z`` of :func:`t_of_z` (NumPy)."""
-    a = 1.0 / (1.0 + np.exp(-z))
-    b = 1.0 / (1.0 + np.exp(z + UP_SHIFT))
+    with np.errstate(over="ignore"):  # far out exp = inf, and the sigmoid 0 or 1, exactly
+        a = 1.0 / (1.0 + np.exp(-z))
+        b = 1.0 / (1.0 + np.exp(z + UP_SHIFT))
     return a * (1.0 - a) + t_up * b * (1.0 - b)
 
 N_POSE = 4  # azimuth, inclination, roll (rad), log scale

@@ -286,9 +286,21 @@ def _residual_unscaled(y, args):
     return residual(y * args.colscale, args)
 
 
+#: Starts of a cloud's loss evaluated together (lax.map's batch).
+POINT_LOSS_BATCH = 4
+
+
+def _losses(Y, args):
+    """The cost of each of a batch of starts of one leaf (the args shared). A photo's starts
+    are vmapped; a cloud's go four at a time (``lax.map``): its residual vmapped over 64
+    starts took six times as long on a CPU (124 against 20 ms, measured)."""
+    if isinstance(args.targets[0], PointTarget):
+        return jax.lax.map(lambda y: _loss(y, args), Y, batch_size=POINT_LOSS_BATCH)
+    return jax.vmap(_loss, in_axes=(0, None))(Y, args)
+
+
 # Compiled once for every Solver: they do not depend on the solver setting.
-# a batch of starts of one leaf: the starts are batched, the args shared
-_LOSS = Persistent(jax.jit(jax.vmap(_loss, in_axes=(0, None))), "loss")
+_LOSS = Persistent(jax.jit(_losses), "loss")
 _RESIDUAL = jax.jit(_residual_unscaled)
 _JACOBIAN = jax.jit(jax.jacfwd(_residual_unscaled))
 _WORLD = jax.jit(world_vertices, static_argnums=(2, 3))

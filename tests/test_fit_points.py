@@ -235,6 +235,30 @@ def test_t_of_z_is_eq1s_range_without_t_up_and_its_derivative_is_exact():
     np.testing.assert_allclose(dt_dz(z, 0.5), fd, rtol=1e-6, atol=1e-10)
 
 
+def test_a_clouds_starts_scored_together_cost_what_each_costs_alone():
+    """The scoring of many starts at once (``lax.map`` in batches, not vmap, for a cloud) gives
+    each start the cost of its own residual."""
+    from wiltfit.fit._fit import SCORE_CHUNK, layout_of
+    from wiltfit.fit._objective import STAGES, get_solver, make_args
+    from wiltfit.fit._points import SCORE_POINTS
+
+    tpl = wiltfit.LeafModel.from_preset("cucumber", length_cm=8.0)
+    lay = layout_of(tpl, 1, 3)
+    rng = np.random.default_rng(4)
+    pts = np.c_[rng.uniform(0, 8, 600), rng.uniform(-3, 3, 600), rng.normal(0, 0.1, 600)]
+    tg = PointTarget.from_points(pts, anchor=np.zeros(3), n_points=SCORE_POINTS)
+    args = make_args(lay.arrays, [tg], STAGES["profile"], y_ref=np.zeros(lay.n_params), base_known=[False], robust_px=[4.0])
+    Y = np.array([lay.pack(rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.6), 0.0, rng.uniform(-0.1, 0.1),
+                           rng.normal(0, 5, (1, 3)), rng.normal(0, 1, lay.n_coef_used), np.zeros(lay.n_joints))
+                  for _ in range(SCORE_CHUNK)])
+    sol = get_solver()
+    got = np.asarray(sol.loss(jnp.asarray(Y), args))
+    for i in (0, 5, SCORE_CHUNK - 1):
+        r = np.asarray(sol.residual(jnp.asarray(Y[i]), args))
+        assert got[i] == pytest.approx(float(r @ r), rel=1e-9)
+    assert len(np.unique(got)) > SCORE_CHUNK // 2  # the starts differ, and so do their costs
+
+
 def test_only_a_clouds_side_veins_may_fold_up():
     from wiltfit.fit._fit import layout_of
     from wiltfit.fit._points import FOLD_UP

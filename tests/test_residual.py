@@ -136,3 +136,23 @@ def test_the_nearest_vertices_faces_find_the_nearest_triangle():
     cand = nearest_faces(S, jnp.asarray(verts), jnp.asarray(vf), 4)
     d_near = np.min(np.asarray(triangle_distance(S[:, None, :], tri[cand])), axis=1)
     np.testing.assert_allclose(d_near, d_all, atol=1e-9)
+
+
+@pytest.mark.parametrize("V", [40, 512, 517, 1024])
+def test_the_grouped_search_returns_top_ks_indices_ties_included(V):
+    """``smallest_k`` gives ``lax.top_k(-d2, k)``'s indices exactly: the same order, ties to the
+    lower index, on rows with many ties (small integers), on distinct values, with infinities,
+    and on widths that are no multiple of the group."""
+    from wiltfit.residual import smallest_k
+
+    rng = np.random.default_rng(V)
+    rows = [
+        rng.integers(0, 6, (200, V)).astype(np.float32),  # ties everywhere
+        rng.normal(size=(200, V)).astype(np.float32) * 1e5,
+        np.where(rng.random((200, V)) < 0.5, np.inf, rng.integers(0, 50, (200, V))).astype(np.float32),
+    ]
+    for d2 in rows:
+        for k in (1, 2, 4, 6):
+            want = np.asarray(jax.lax.top_k(-jnp.asarray(d2), k)[1])
+            got = np.asarray(jax.jit(smallest_k, static_argnums=1)(jnp.asarray(d2), k))
+            np.testing.assert_array_equal(got, want)

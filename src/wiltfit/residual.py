@@ -246,6 +246,33 @@ def _argmin_rows(x):
     return jnp.min(jnp.where(x <= m, idx, x.shape[1]), axis=1)
 
 
+#: Vertices per group in :func:`smallest_k`'s search.
+NEAR_GROUP = 16
+
+
+def smallest_k(d2, k: int, group: int = NEAR_GROUP):
+    """``(K, k)`` indices of the ``k`` smallest entries of each row of ``d2 (K, V)``, smallest
+    first and ties to the lower index: what ``lax.top_k(-d2, k)`` returns, in a fraction of
+    its time on a CPU.
+
+    The columns are taken in groups of ``group`` consecutive ones. The ``k`` smallest entries
+    lie in the ``k`` groups whose smallest entries are smallest (a group ranked below ``k``
+    others holds nothing smaller than ``k`` entries), so ``top_k`` runs on the groups' minima
+    and then on those groups' ``k * group`` columns instead of on all ``V``."""
+    K, V = d2.shape
+    if V <= 2 * k * group:
+        return jax.lax.top_k(-d2, k)[1]
+    pad = (-V) % group
+    if pad:
+        d2 = jnp.pad(d2, ((0, 0), (0, pad)), constant_values=jnp.inf)
+    gmin = jnp.min(d2.reshape(K, -1, group), axis=2)
+    # in column order, so that a tie between two groups' columns goes to the lower index
+    g = jnp.sort(jax.lax.top_k(-gmin, k)[1], axis=1)
+    cols = (g[:, :, None] * group + jnp.arange(group, dtype=g.dtype)).reshape(K, k * group)
+    j = jax.lax.top_k(-jnp.take_along_axis(d2, cols, axis=1), k)[1]
+    return jnp.minimum(jnp.take_along_axis(cols, j, axis=1), V - 1)
+
+
 def nearest_faces(samples, vertices, vertex_faces, k: int):
     """``(K, k m)`` candidate faces of each sample: those listed for its ``k`` nearest vertices."""
     s32, v32 = samples.astype(jnp.float32), vertices.astype(jnp.float32)  # a search: single precision
@@ -253,7 +280,7 @@ def nearest_faces(samples, vertices, vertex_faces, k: int):
     d2 = jnp.sum(v32 * v32, axis=1)[None, :] - 2.0 * s32 @ v32.T  # (K, V)
     if k == 1:
         return vertex_faces[_argmin_rows(d2)]
-    _, near = jax.lax.top_k(-d2, k)  # (K, k); on the product's ranks: cheaper than on differences
+    near = smallest_k(d2, k)  # (K, k); on the product's ranks: cheaper than on differences
     return vertex_faces[near].reshape(samples.shape[0], -1)
 
 

@@ -491,3 +491,29 @@ def test_a_green_leaf_too_thin_to_seed_the_mask_is_found_on_its_own():
     img2, _, _, _ = edge_on_leaf(edge, np.full(159, 4.0), np.array([0.0, 1.0]), 2000.0, rng=np.random.default_rng(6), **kw)
     with pytest.raises(WiltfitError, match="no leaf found"):
         segment_leaf(img2)
+
+
+def test_a_thin_leaf_on_a_green_stem_as_thick_is_found():
+    """A narrow leaf seen edge-on in a 960x720 photo (nowhere 6 px thick) on a green stem as
+    thin, joined to it: the one thin part runs into the image's border, as a frame or tray
+    edge does, so nothing was found ("no leaf found", leafgen's held-out seed 2771). A part
+    that enters the image in one place and turns (the leaf away from its stem) is now kept
+    when nothing else is there; a straight strip, or an edge that runs from side to side, is
+    not."""
+    from wiltfit.fit import photo_view
+
+    kw = dict(colours=((240, 235, 222), (40, 85, 35), (45, 95, 40)), blur=0.7, noise=2.0, shape=(720, 960))
+    s = np.linspace(0, 1, 160)
+    arc = np.column_stack([465 + 350 * s, 238 - 25 * np.sin(np.pi * s) + 110 * s**2])
+    img, leaf, stem, base = edge_on_leaf(arc, 3.5 * (1 - s) ** 0.7 + 1.0, np.array([-0.2, np.sqrt(0.96)]), 0.0,
+                                         rng=np.random.default_rng(8), stem_width=4, **kw)
+    got = segment_leaf(img)
+    assert mask_iou(got, leaf) >= 0.8
+    assert got[stem].mean() <= 0.1, "the stem is taken for the leaf"
+    v = photo_view(img, px_per_cm=40.0, view="side")
+    assert v.base_from_stem and np.hypot(*(np.asarray(v.camera.anchor) - base)) <= 10.0
+    # a frame's corner: two straight edges that meet, each running into the border
+    corner = np.column_stack([np.r_[np.linspace(-10, 400, 80), np.full(80, 400.0)], np.r_[np.full(80, 300.0), np.linspace(300, 730, 80)]])
+    img2, _, _, _ = edge_on_leaf(corner, np.full(159, 4.0), np.array([0.0, 1.0]), 2000.0, rng=np.random.default_rng(9), **kw)
+    with pytest.raises(WiltfitError, match="no leaf found"):
+        segment_leaf(img2)

@@ -475,7 +475,14 @@ def _clean(
                     grown, m = ndimage.label(levels.grow | big[lab], structure=_EIGHT)
                     edge = np.zeros(m + 1, bool)
                     edge[np.concatenate([grown[[0, -1], :].ravel(), grown[:, [0, -1]].ravel()])] = True
-                    keep = big & ~edge[ndimage.maximum(grown, lab, np.arange(n + 1)).astype(int)]
+                    at = ndimage.maximum(grown, lab, np.arange(n + 1)).astype(int)
+                    keep = big & ~edge[at]
+                    if not keep.any():
+                        # nor one that ends inside: a leaf still on its stem, which leads off
+                        # the image (a thin leaf seen edge-on on a green stem as thick); it
+                        # enters the image in one place and turns, where an edge runs straight
+                        plants = [g for g in np.flatnonzero(edge) if g and _enters_once_and_turns(grown == g, min_thickness)]
+                        keep = big & np.isin(at, plants)
             keep[0] = False
             seed = keep[lab]
     mask = _keep_touching(levels.grow | seed, seed)
@@ -488,6 +495,30 @@ def _clean(
     if fill_holes:
         mask = _fill_holes(mask, _MAX_HOLE_FRACTION)
     return mask
+
+
+#: A part that turns (its spread across its main axis, in widths) is no straight edge.
+_TURN_WIDTHS = 3.0
+
+
+def _enters_once_and_turns(part: np.ndarray, width: float) -> bool:
+    """Whether a part that touches the image's border does so in one place and is not
+    straight: its pixels' spread across their main axis (standard deviation) is at least
+    ``_TURN_WIDTHS`` times ``width``. A frame or tray edge runs straight, or from one side to
+    another; a stem with its leaf comes in from one side and the leaf turns away from it."""
+    from scipy import ndimage
+
+    ring = np.zeros(part.shape, bool)
+    ring[[0, -1], :] = True
+    ring[:, [0, -1]] = True
+    if ndimage.label(part & ring, structure=_EIGHT)[1] != 1:
+        return False
+    v, u = np.nonzero(part)
+    if len(u) < 3:
+        return False
+    c = np.stack([u, v], axis=1).astype(float)
+    c -= c.mean(axis=0)
+    return bool(np.sqrt(max(np.linalg.eigvalsh(c.T @ c / len(c))[0], 0.0)) >= _TURN_WIDTHS * width)
 
 
 def _half_contrast(mask: np.ndarray, contrast: np.ndarray, seed: np.ndarray) -> np.ndarray:

@@ -9,6 +9,7 @@ and the base pixel in the photo is estimated. The errors are against leafgen's t
     python benchmarks/fit_independent.py --seeds 0-19            # tuning seeds
     python benchmarks/fit_independent.py --seeds 1000-1039       # held out
     python benchmarks/fit_independent.py --seeds 1000-1039 --view both --input mask
+    python benchmarks/fit_independent.py --seeds 1000-1039 --x64   # in float64, as the CLI fits
 
 Prints one line per case and the distribution: convergence rate, chord droop error (median, 90th
 percentile, max), tip drop error as a fraction of the length, and whether every fit off by more
@@ -105,7 +106,13 @@ def main(argv=None):
     ap.add_argument("--size", default="960x720", help="photo size WxH")
     ap.add_argument("--px-per-cm", type=float, default=40.0)
     ap.add_argument("--json", help="write the rows and the summary here")
+    ap.add_argument("--x64", action="store_true",
+                    help="fit in float64, as `wiltfit fit` does (default: JAX's float32, what a notebook gets)")
     a = ap.parse_args(argv)
+    if a.x64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
     W, H = (int(x) for x in a.size.split("x"))
     views = ("side", "top") if a.view == "both" else (a.view,)
     rows = []

@@ -444,3 +444,39 @@ def test_a_killed_worker_s_rows_are_fitted_elsewhere_exactly_once(dask_cluster, 
     ref = {r["id"]: r for r in _read_table(bad_rows_run.out / "traits.csv")}["plant_01"]  # the same photo, fitted locally
     for r in table:
         _traits_agree(r, ref)
+
+
+def test_a_batch_builds_each_template_once_however_many_it_has(monkeypatch):
+    """A batch builds each row's template to find its size bucket, and again to fit it. With
+    the compilation cache off there is no template cache on disk, and only the last 16 built
+    were kept: a batch of 100 templates built most of them twice (0.6-0.9 s a scan). They are
+    now kept pickled as well, up to a size."""
+    import numpy as np
+
+    from wiltfit import _cache
+    from wiltfit.batch import _work
+    from wiltfit.batch._manifest import TemplateSpec
+
+    builds = []
+    real = _cache.cached_template
+
+    def counting(**kw):
+        builds.append(kw["length_cm"])
+        return real(**kw)
+
+    monkeypatch.setattr(_cache, "cached_template", counting)
+    monkeypatch.setattr(_work, "_TEMPLATE_CACHE", 1)
+    monkeypatch.setattr(_work, "_TEMPLATES", type(_work._TEMPLATES)())
+    monkeypatch.setattr(_work, "_PICKLED", type(_work._PICKLED)())
+    specs = [TemplateSpec("preset", "cucumber", float(L)) for L in (6, 7, 8)]
+    first = [_work._template(s) for s in specs]  # as for the buckets
+    again = [_work._template(s) for s in specs]  # as for the fits
+    assert builds == [6.0, 7.0, 8.0]
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a.vertices, b.vertices)
+        np.testing.assert_array_equal(a.faces, b.faces)
+    # beyond the size kept, the oldest are built again
+    monkeypatch.setattr(_work, "_TEMPLATE_BYTES_MAX", 1)
+    _work._template(TemplateSpec("preset", "cucumber", 9.0))
+    _work._template(specs[0])
+    assert builds == [6.0, 7.0, 8.0, 9.0, 6.0]

@@ -133,6 +133,12 @@ def store(opt: Options, row: ManifestRow, rec: dict, write: Callable[[Path], Non
 _PREPARED: set = set()
 _TEMPLATES: "OrderedDict[TemplateSpec, Any]" = OrderedDict()
 _TEMPLATE_CACHE = 16
+#: Every template built in this process, pickled (about 1.2 MB for a scan's, loaded in about a
+#: millisecond), up to this many bytes: a batch builds each row's template to find its size
+#: bucket and again to fit it, and with the compilation cache off (no template cache on disk)
+#: the objects kept above were too few for a batch of many templates (0.6-0.9 s a build).
+_TEMPLATE_BYTES_MAX = 256 * 2**20
+_PICKLED: "OrderedDict[TemplateSpec, bytes]" = OrderedDict()
 
 
 def _prepare_process(cache: bool) -> None:
@@ -157,6 +163,12 @@ def _template(spec: TemplateSpec):
     if tpl is not None:
         _TEMPLATES.move_to_end(spec)
         return tpl
+    import pickle
+
+    data = _PICKLED.get(spec)
+    if data is not None:
+        _PICKLED.move_to_end(spec)
+        return _keep(spec, pickle.loads(data))
     from .._cache import cached_template
     from ..images import load_image
 
@@ -168,6 +180,17 @@ def _template(spec: TemplateSpec):
         tpl = cached_template(scan=scan, px_per_cm=spec.scale, base=spec.base, tip=spec.tip)
     else:
         tpl = cached_template(preset=spec.source, length_cm=spec.scale)
+    try:
+        _PICKLED[spec] = pickle.dumps(tpl, protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception:  # noqa: BLE001 -- a speed-up only
+        log.debug("template %s not kept pickled", spec, exc_info=True)
+    while _PICKLED and sum(len(b) for b in _PICKLED.values()) > _TEMPLATE_BYTES_MAX:
+        _PICKLED.popitem(last=False)
+    return _keep(spec, tpl)
+
+
+def _keep(spec: TemplateSpec, tpl):
+    """``tpl``, kept among the last ``_TEMPLATE_CACHE`` templates used."""
     _TEMPLATES[spec] = tpl
     while len(_TEMPLATES) > _TEMPLATE_CACHE:
         _TEMPLATES.popitem(last=False)

@@ -305,3 +305,20 @@ def test_stem_junctions_find_where_a_stem_meets_the_blade_and_nothing_without_on
     ends = _base_candidates(pts, None, 10.0)
     assert any(e == 2 and np.linalg.norm(p - [2.0, 0.0, 0.0]) < 1.0 for e, p in ends)
     assert stem_junctions(_disc_with_stem(stem=False), 10.0) == []
+
+
+def test_a_cloud_that_shows_its_stem_is_fitted_from_where_the_stem_meets_the_blade():
+    """A lobed leaf, nearly flat, fits its points about as well turned about its stem with its
+    base on a lobe, and such a fit has many points off it, some nearer its base by chance: the
+    stem the cloud shows decides (tuning seed 5309, fitted 7.5 cm from its base before)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    from bench_points import make_cloud
+
+    case, tpl, pts, _ = make_cloud(5309)
+    fit = wiltfit.fit_points(pts, tpl)
+    L = case.truth["length_cm"]
+    assert np.linalg.norm(fit.pose["base_xyz"]) <= 0.15 * L, fit.pose  # leafgen's base is the origin
+    assert abs(fit.traits.droop_angle_deg - case.truth["droop_angle_deg"]) <= 2.0

@@ -54,3 +54,24 @@ def test_a_leaf_curled_past_vertical_is_fitted_with_a_pull_past_vertical(hook):
     assert fit.pose["pull_deg"] > 0 and eq1.pose["pull_deg"] == 0
     assert fit.boundary_px < eq1.boundary_px
     assert abs(fit.traits.droop_angle_deg - truth) <= 5.0
+
+
+def test_a_cloud_of_a_leaf_curled_past_vertical_is_fitted_with_a_pull_past_vertical(hook):
+    """The point-cloud fit does the same: its eq. (1) fit, which cannot follow the tip, is
+    fitted again pulled past vertical, and that fit is kept, closer to the points."""
+    import wiltfit.fit._points as P
+
+    case, tpl = hook
+    truth = case.truth["droop_angle_deg"]
+    pts = leafgen.sample_points(case, 20000)
+    fit = wiltfit.fit_points(pts, tpl)
+    core = pts[P._inliers(pts)]
+    stems = P.stem_junctions(core, float(tpl.length_cm))
+    eq1 = P._fit_once(pts, core, P._base_candidates(core, None, float(tpl.length_cm), stems), stems, tpl, None, None,
+                      "levenberg-marquardt", P.STAGE_STEPS, P.FIT_POINTS, 0.0)
+    print("truth", truth, "fit", fit.traits.droop_angle_deg, fit.converged, fit.pose["pull_deg"], fit.quality,
+          "eq1", eq1.traits.droop_angle_deg, eq1.converged, eq1.quality)
+    assert not eq1.converged and eq1.pose["pull_deg"] == 0
+    assert fit.pose["pull_deg"] == pytest.approx(P.PULL_DEG)
+    assert fit.quality[0]["median_cm"] < eq1.quality[0]["median_cm"]
+    assert abs(fit.traits.droop_angle_deg - truth) <= 5.0

@@ -18,7 +18,15 @@ best of each end and mirror image go through stage 1 together.
 Which end is the base. Of the tracks about as good as the best, the one with more points off
 the leaf nearer its base than its tip: a stem (or the petiole and the plant) leaves a leaf at
 its base. The later stages drop the points far off the leaf and the stem's points along the
-line they leave the base by (those right at the base would pull it toward the stem).
+line they leave the base by (those right at the base would pull it toward the stem). Where the
+cloud shows a stem and that track's base is far from where the stem meets the blade, the best
+track about as good with its base there wins.
+
+A leaf curled past vertical. Eq. (1) turns every joint toward straight down, so its chain hangs
+at most vertical. A fit that does not converge and has a midvein bone near vertical is fitted
+again with every joint turning toward a direction 45° past straight down, back toward the base
+(the photo fit's curled-under fit, ``pose["pull_deg"]``); that fit is the answer where it
+converges and the first did not, or its points lie clearly closer.
 """
 
 from __future__ import annotations
@@ -75,6 +83,14 @@ INCLINE_STEPS = (-15.0, 0.0, 15.0)
 #: half-blade folded up along the midrib by up to about 18 degrees per joint, a V-fold, which a
 #: cloud shows and eq. (1) (which only turns toward straight down) cannot bend.
 FOLD_UP = 0.5
+#: A fit that does not converge and has a bone of its midvein within ``HOOK_BONE_DEG`` of
+#: straight down may be a leaf curled past vertical: it is fitted again with every joint
+#: turning toward a direction ``PULL_DEG`` past straight down, back toward the base (the
+#: photo fit's tilt), and that fit is the answer where it converges and the first did not, or
+#: its points' median distance is at most ``PULL_BETTER`` of the first's.
+HOOK_BONE_DEG = 20.0
+PULL_DEG = 45.0
+PULL_BETTER = 0.8
 
 
 def _inliers(xyz: np.ndarray, k: int = 8) -> np.ndarray:
@@ -136,13 +152,13 @@ STEM_WIDTH = 0.35
 STEM_RADIUS = 0.1
 
 
-def _base_candidates(xyz: np.ndarray, base, length_cm: float) -> list[tuple[int, np.ndarray]]:
+def _base_candidates(xyz: np.ndarray, base, length_cm: float, junctions=None) -> list[tuple[int, np.ndarray]]:
     """``(end, point)`` pairs where the base may be: a given base (end 0), else, from each end
     of the cloud's centreline (end 0 and 1), the end itself and where the centreline first
     enters the blade (a stem or petiole beyond the blade is thin: few points near it), and
     where each stem the cloud shows meets the blade, far from those (end 2,
-    :func:`stem_junctions`: a broad leaf's centreline runs from lobe to lobe, and its stem
-    passes under the blade)."""
+    :func:`stem_junctions` unless ``junctions`` gives them: a broad leaf's centreline runs
+    from lobe to lobe, and its stem passes under the blade)."""
     from scipy.spatial import cKDTree
 
     if base is not None:
@@ -158,7 +174,7 @@ def _base_candidates(xyz: np.ndarray, base, length_cm: float) -> list[tuple[int,
         if first != order[0]:
             out.append((end, path[first]))
     # a stem's junction, unless the centreline already has a candidate near it
-    for p in stem_junctions(xyz, length_cm):
+    for p in stem_junctions(xyz, length_cm) if junctions is None else junctions:
         if min(float(np.linalg.norm(p - q)) for _, q in out) > STEM_NEW * length_cm:
             out.append((2, p))
     return out
@@ -320,6 +336,43 @@ def fit_points(
             f"the cloud is {ext:.3g} cm across and the template {L:.3g} cm long: is the points' unit right"
             + (", or is it more than one leaf (pick one with wiltfit.points.select_leaf)?" if ext > L else "?")
         )
+    core = xyz[_inliers(xyz)]
+    stems = stem_junctions(core, L) if base is None else []
+    bases = _base_candidates(core, base, L, stems)
+    res = _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_steps, n_points, 0.0)
+    if res.converged or not _reach_past_vertical(res):
+        return res
+    # a leaf whose tip curls past vertical, back under toward the base, is out of eq. (1)'s
+    # reach: fitted again with every joint turning toward a direction PULL_DEG past straight
+    # down (the photo fit's curled-under fit); the better match is the answer
+    other = _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_steps, n_points, math.radians(PULL_DEG))
+    steps = res.steps + other.steps
+    med, med_o = res.quality[0]["median_cm"], other.quality[0]["median_cm"]
+    if other.traits is not None and ((other.converged and not res.converged) or med_o <= PULL_BETTER * med):
+        res = other
+    res.steps = steps
+    return res
+
+
+def _reach_past_vertical(res) -> bool:
+    """Whether a fit by eq. (1) may be a leaf curled past vertical: it did not converge and
+    some bone of its midvein hangs within ``HOOK_BONE_DEG`` of straight down."""
+    if res.traits is None:
+        return False
+    J = np.asarray(res.joints)[np.asarray(res.template.skeleton.vein_joints(0))]
+    d = np.diff(J, axis=0)
+    n = np.linalg.norm(d, axis=1)
+    ok = n > 0
+    if not ok.any():
+        return False
+    down = np.degrees(np.arccos(np.clip(-d[ok, 2] / n[ok], -1.0, 1.0)))
+    return bool(down.min() <= HOOK_BONE_DEG)
+
+
+def _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_steps, n_points, pull: float) -> FitResult:
+    """One fit of the cloud (``core``: its points without scattered outliers; ``bases``: where
+    the base may be; ``stems``: where the stems it shows meet the blade), every joint turning toward a direction ``pull`` (rad) past straight down
+    (0: eq. (1))."""
     sol = get_solver(solver, max_steps, rtol=CLOUD_TOL, atol=CLOUD_TOL)
     sol1 = get_solver(solver, min(max_steps, STAGE1_STEPS), rtol=CLOUD_TOL, atol=CLOUD_TOL)
     # the pose, the ends and the wilt's start are chosen with eq. (1)'s range (lay0); the later
@@ -327,9 +380,6 @@ def fit_points(
     # lobed and cordate leaves over or end for end
     lay0 = layout_of(template, 1, offset_dim=3)
     lay = layout_of(template, 1, offset_dim=3, fold_up=FOLD_UP)
-    good = _inliers(xyz)
-    core = xyz[good]
-    bases = _base_candidates(core, base, L)
     known = [base is not None]
     y_ref = np.zeros(lay.n_params)
 
@@ -340,7 +390,8 @@ def fit_points(
 
     def args_for(stage_name, tg=target, layout=lay):
         stage, robust_cm = CLOUD_STAGES[stage_name]
-        return make_args(layout.arrays, [tg], stage, y_ref=y_ref, base_known=known, robust_px=[robust_cm / POINT_UNIT_CM])
+        return make_args(layout.arrays, [tg], stage.replace(pull=pull), y_ref=y_ref, base_known=known,
+                         robust_px=[robust_cm / POINT_UNIT_CM])
 
     # stage 0: every start scored in one call; the best of each end and mirror image go on
     Y, keys = _starts(core, bases, lay0, template, anchor)
@@ -351,7 +402,7 @@ def fit_points(
     a1 = args_for("profile", coarse, lay0)  # stage 1 is coarse too: the later stages refine
     Ys, codes, n, loss, _ = solve_stage(sol1, Y0, a1)
     steps += int(n.sum())
-    best, undecided = _pick_end(sol, lay0, template, Ys, loss, args_for("joints", layout=lay0))
+    best, undecided = _pick_end(sol, lay0, template, Ys, loss, args_for("joints", layout=lay0), stems)
     if base is not None:
         undecided = ""  # a given base decides
     y = Ys[best : best + 1]
@@ -376,11 +427,14 @@ END_COST = 3.0
 #: the winner has more off-leaf points at its base by this fraction of the points (a stem).
 RIVAL_COST = 1.25
 STEM_MARGIN = 0.02
+#: A track's base is near a stem's junction within this fraction of the length (a junction
+#: is found up to about a tenth of the length down the stem).
+STEM_FAR = 0.25
 
 
-def _placed(sol, tpl_arrays, y, anchor, n_vertices: int):
-    """The leaf's vertices and joints of ``y`` in the cloud's frame (cm)."""
-    world, off, _, joints = sol.world(jnp.asarray(y), tpl_arrays, 1, 3)
+def _placed(sol, args, y, anchor, n_vertices: int):
+    """The leaf's vertices and joints of ``y`` (a fit of ``args``) in the cloud's frame (cm)."""
+    world, off, _, joints = sol.world(jnp.asarray(y), args.tpl, 1, 3, args.w.pull)
     shift = np.asarray(anchor) + np.asarray(off)[0] * POINT_UNIT_CM
     return np.asarray(world)[:n_vertices] + shift, np.asarray(joints) + shift
 
@@ -397,7 +451,7 @@ def _target_points(tg: PointTarget) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(tg.anchor) + np.asarray(tg.points) * POINT_UNIT_CM, np.asarray(tg.weights)
 
 
-def _pick_end(sol, lay, template, Ys, loss, args) -> tuple[int, str]:
+def _pick_end(sol, lay, template, Ys, loss, args, stems=()) -> tuple[int, str]:
     """The track to go on with, and why the cloud leaves its ends undecided ("" when it does
     not).
 
@@ -405,7 +459,13 @@ def _pick_end(sol, lay, template, Ys, loss, args) -> tuple[int, str]:
     leaf nearer its base than its tip wins (a stem, or the petiole and the plant it joins,
     leaves the blade at its base; nothing leaves the tip; scattered outliers fall on both sides
     alike). Undecided: a track with base and tip the other way round costs about as much
-    (``RIVAL_COST``) and has about as many off-leaf points at its base (``STEM_MARGIN``)."""
+    (``RIVAL_COST``) and has about as many off-leaf points at its base (``STEM_MARGIN``).
+
+    Where the cloud shows a stem (``stems``, the first the one of most points) and the track so
+    chosen has its base far from where it meets the blade (``STEM_FAR`` of the length), the
+    best of the tracks about as good whose base is near it wins: a leaf fitted badly has many
+    points off it, and those may lie nearer its base by chance (a lobed leaf fitted turned
+    about its stem)."""
     ok = np.isfinite(loss)
     if not ok.any():
         return 0, ""
@@ -419,11 +479,16 @@ def _pick_end(sol, lay, template, Ys, loss, args) -> tuple[int, str]:
     for i in range(len(Ys)):
         if not (ok[i] and loss[i] <= END_COST * lb):
             continue
-        v, j = _placed(sol, args.tpl, Ys[i], np.asarray(tg.anchor), len(template.vertices))
+        v, j = _placed(sol, args, Ys[i], np.asarray(tg.anchor), len(template.vertices))
         far = pts[_off_leaf(point_distances(pts, v, lay))]
         nb = np.linalg.norm(far - j[0], axis=1) < np.linalg.norm(far - j[tip], axis=1)
         info[i] = ((int(nb.sum()) - int((~nb).sum()), -float(loss[i])), j[0])
     best = max(info, key=lambda i: info[i][0])
+    if len(stems):
+        s0 = np.asarray(stems[0])
+        near = [i for i in info if np.linalg.norm(info[i][1] - s0) <= STEM_FAR * L]
+        if near and np.linalg.norm(info[best][1] - s0) > STEM_FAR * L:
+            return min(near, key=lambda i: loss[i]), ""
     (stem_b, neg_b), base_b = info[best]
     margin = max(STEM_MARGIN * len(pts), 5)
     for i, ((stem_i, neg_i), base_i) in info.items():
@@ -442,7 +507,7 @@ def _trimmed(sol, lay, template, y, args) -> PointTarget:
 
     tg = args.targets[0]
     pts, w = _target_points(tg)
-    v, j = _placed(sol, args.tpl, y, np.asarray(tg.anchor), len(template.vertices))
+    v, j = _placed(sol, args, y, np.asarray(tg.anchor), len(template.vertices))
     d = point_distances(pts, v, lay)
     far = _off_leaf(d) & (w > 0)
     drop = far.copy()
@@ -489,7 +554,7 @@ def _finish(sol, lay, template, xyz, anchor, y, code, steps, args, r, J) -> FitR
     from ..traits import leaf_traits
 
     y, finite, messages = checked_params(y)
-    world_pad, off, t, world_j = sol.world(jnp.asarray(y), args.tpl, 1, 3)
+    world_pad, off, t, world_j = sol.world(jnp.asarray(y), args.tpl, 1, 3, args.w.pull)
     nV, nJ = len(template.vertices), template.n_joints
     world_v, t, world_j = np.asarray(world_pad)[:nV], np.asarray(t)[:nJ], np.asarray(world_j)[:nJ]
     base_xyz = np.asarray(anchor) + np.asarray(off)[0] * POINT_UNIT_CM
@@ -517,6 +582,7 @@ def _finish(sol, lay, template, xyz, anchor, y, code, steps, args, r, J) -> FitR
     poseinfo = dict(
         azimuth_deg=math.degrees(p[0]), inclination_deg=math.degrees(p[1]),
         roll_deg=math.degrees((p[2] + math.pi) % (2 * math.pi) - math.pi), scale=scale, base_xyz=base_xyz.tolist(),
+        pull_deg=math.degrees(float(args.w.pull)),
     )
     traits = None
     if np.all(np.isfinite(world_v)):

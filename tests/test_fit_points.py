@@ -181,10 +181,9 @@ def test_independent_clouds_give_finite_traits_near_the_truth(held_out):
     assert np.median(d) <= 10.0, d
 
 
-@pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 5500-5529 "
-                   "(held out) measured droop |error| median 1.0 deg, p90 9.4 deg, max 98 deg; tip drop median 2.0 % "
-                   "of the length; vein droop median 4.5 deg; RMS 2.4x the noise (median), 12.1x (max); on 5200-5229 "
-                   "droop median 1.3 deg, max 51 deg, vein median 4.4 deg, RMS 2.1x (median)",
+@pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 5700-5729 "
+                   "(held out) measured droop |error| median 0.86 deg, p90 3.6 deg, max 9.1 deg; tip drop median 1.6 % "
+                   "of the length; vein droop median 3.1 deg; RMS 1.7x the noise (median), 7.8x (max)",
                    strict=False)
 def test_independent_clouds_meet_the_targets(held_out):
     d = np.abs([r["droop_err_deg"] for r in held_out])

@@ -438,6 +438,27 @@ def test_overlay_figure_is_written_atomically(case_dir, tmp_path):
     assert len(plot_fit_overlay(photo, mask, outline).axes) == 2
 
 
+def test_the_overlay_shows_the_leafs_part_of_the_photo_in_the_photos_shape():
+    from wiltfit.overlay import plot_fit_overlay
+
+    H, W = 720, 960
+    photo = np.full((H, W, 3), 200, dtype=np.uint8)
+    mask = np.zeros((H, W), dtype=bool)
+    mask[300:340, 500:640] = True  # a small leaf
+    outline = np.array([[490.0, 295.0], [660.0, 300.0], [650.0, 350.0], [495.0, 345.0]])
+    fig = plot_fit_overlay(photo, mask, outline)
+    for ax in fig.axes:
+        (u0, u1), (v1, v0) = ax.get_xlim(), ax.get_ylim()
+        assert 0 <= u0 + 0.5 and u1 + 0.5 <= W and 0 <= v0 + 0.5 and v1 + 0.5 <= H  # inside the photo
+        assert u0 < 490 and u1 > 660 and v0 < 295 and v1 > 350  # the leaf and the fit, with a margin
+        assert u1 - u0 < W / 2  # zoomed in
+        assert (v1 - v0) / (u1 - u0) == pytest.approx(H / W, rel=0.02)  # the photo's shape
+    # a leaf that fills the photo, or no leaf at all: the whole photo
+    for m in (np.ones((H, W), dtype=bool), np.zeros((H, W), dtype=bool)):
+        ax = plot_fit_overlay(photo, m, np.zeros((0, 2))).axes[0]
+        assert ax.get_xlim() == (-0.5, W - 0.5) and ax.get_ylim() == (H - 0.5, -0.5)
+
+
 @pytest.mark.parametrize(
     "which, word",
     [("photo", "photo"), ("mask", "target_mask"), ("outline", "fitted_outline_px"), ("path", "folder")],

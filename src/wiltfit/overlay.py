@@ -120,14 +120,19 @@ def plot_fit_overlay(
     H, W = m.shape
     ncol = 3 if mesh3d is not None else 2
     fig = Figure(figsize=(3.6 * ncol, 3.6 * max(H / W, 0.5) + 0.6), layout="constrained")
+    # the panels show the leaf's part of the photo (a leaf is often a small part of it), as
+    # images no finer than twice the panel's pixels at ``dpi`` (drawn in photo pixels)
+    u0, v0, u1, v1 = _window(m, outlines)
+    most = max(int(2 * 3.6 * dpi), 16)
+    extent = (u0 - 0.5, u1 - 0.5, v1 - 0.5, v0 - 0.5)
     ax0 = fig.add_subplot(1, ncol, 1)
-    ax0.imshow(img)
+    ax0.imshow(_shrunk(img[v0:v1, u0:u1], most), extent=extent)
     for c in outlines:
         cc = np.vstack([c, c[:1]])
         ax0.plot(cc[:, 0], cc[:, 1], color=_FIT_COLOUR, lw=1.2)
     ax0.set_title("photo + fitted outline", fontsize=9)
     ax1 = fig.add_subplot(1, ncol, 2)
-    ax1.imshow(m, cmap="gray", vmin=0, vmax=1)
+    ax1.imshow(_shrunk(m[v0:v1, u0:u1].astype(np.uint8) * 255, most), cmap="gray", vmin=0, vmax=255, extent=extent)
     for c in outline_from_mask(m):
         cc = np.vstack([c, c[:1]])
         ax1.plot(cc[:, 0], cc[:, 1], color=_MASK_COLOUR, lw=1.0)
@@ -136,8 +141,8 @@ def plot_fit_overlay(
         ax1.plot(cc[:, 0], cc[:, 1], color=_FIT_COLOUR, lw=1.2, ls="--")
     ax1.set_title("silhouette (blue) vs fit (red)", fontsize=9)
     for ax in (ax0, ax1):
-        ax.set_xlim(-0.5, W - 0.5)
-        ax.set_ylim(H - 0.5, -0.5)
+        ax.set_xlim(u0 - 0.5, u1 - 0.5)
+        ax.set_ylim(v1 - 0.5, v0 - 0.5)
         ax.set_xticks([])
         ax.set_yticks([])
     if mesh3d is not None:
@@ -169,6 +174,50 @@ def plot_fit_overlay(
     if path is not None:
         _save_atomic(fig, Path(path), dpi)
     return fig
+
+
+#: The panels show the silhouette and the fitted outline with this fraction of their extent
+#: around them (at least ``WINDOW_MIN_PX``), widened to the photo's shape.
+WINDOW_MARGIN = 0.3
+WINDOW_MIN_PX = 24
+
+
+def _window(mask: np.ndarray, outlines: list[np.ndarray]) -> tuple[int, int, int, int]:
+    """``(u0, v0, u1, v1)``: the part of the photo the panels show. The silhouette and the
+    fitted outline with a margin, widened to the photo's aspect ratio and kept inside it; the
+    whole photo where they are empty or fill most of it."""
+    H, W = mask.shape
+    vs, us = np.nonzero(mask)
+    pts = [np.stack([us, vs], axis=1).astype(float)] if len(us) else []
+    pts += [c[np.all(np.isfinite(c), axis=1)] for c in outlines]
+    pts = [p for p in pts if len(p)]
+    if not pts:
+        return 0, 0, W, H
+    p = np.concatenate(pts)
+    lo, hi = np.maximum(p.min(axis=0), 0), np.minimum(p.max(axis=0) + 1, (W, H))
+    if np.any(hi <= lo):
+        return 0, 0, W, H
+    size = hi - lo
+    pad = max(WINDOW_MARGIN * float(size.max()), WINDOW_MIN_PX)
+    w, h = size + 2 * pad
+    w, h = max(w, h * W / H), max(h, w * H / W)  # the photo's shape
+    if w >= W or h >= H:
+        return 0, 0, W, H
+    c = (lo + hi) / 2
+    u0 = int(round(min(max(c[0] - w / 2, 0), W - w)))
+    v0 = int(round(min(max(c[1] - h / 2, 0), H - h)))
+    return u0, v0, min(u0 + int(round(w)), W), min(v0 + int(round(h)), H)
+
+
+def _shrunk(a: np.ndarray, most: int) -> np.ndarray:
+    """``a`` averaged down (OpenCV's area interpolation) to at most ``most`` pixels across."""
+    import cv2
+
+    h, w = a.shape[:2]
+    f = most / max(h, w)
+    if f >= 1.0:
+        return a
+    return cv2.resize(a, (max(int(round(w * f)), 1), max(int(round(h * f)), 1)), interpolation=cv2.INTER_AREA)
 
 
 def _save_atomic(fig, path: Path, dpi: int) -> None:

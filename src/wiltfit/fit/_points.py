@@ -355,8 +355,8 @@ def fit_points(
 
 
 def _reach_past_vertical(res) -> bool:
-    """Whether a fit by eq. (1) may be a leaf curled past vertical: it did not converge and
-    some bone of its midvein hangs within ``HOOK_BONE_DEG`` of straight down."""
+    """Whether a fit by eq. (1) that did not converge may be a leaf curled past vertical: some
+    bone of its midvein hangs within ``HOOK_BONE_DEG`` of straight down."""
     if res.traits is None:
         return False
     J = np.asarray(res.joints)[np.asarray(res.template.skeleton.vein_joints(0))]
@@ -370,9 +370,9 @@ def _reach_past_vertical(res) -> bool:
 
 
 def _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_steps, n_points, pull: float) -> FitResult:
-    """One fit of the cloud (``core``: its points without scattered outliers; ``bases``: where
-    the base may be; ``stems``: where the stems it shows meet the blade), every joint turning toward a direction ``pull`` (rad) past straight down
-    (0: eq. (1))."""
+    """One fit of the cloud, every joint turning toward a direction ``pull`` (rad) past
+    straight down (0: eq. (1)). ``core`` is the cloud without its scattered outliers,
+    ``bases`` where the base may be, ``stems`` where the stems it shows meet the blade."""
     sol = get_solver(solver, max_steps, rtol=CLOUD_TOL, atol=CLOUD_TOL)
     sol1 = get_solver(solver, min(max_steps, STAGE1_STEPS), rtol=CLOUD_TOL, atol=CLOUD_TOL)
     # the pose, the ends and the wilt's start are chosen with eq. (1)'s range (lay0); the later

@@ -67,8 +67,8 @@ def test_a_cloud_of_a_leaf_curled_past_vertical_is_fitted_with_a_pull_past_verti
     fit = wiltfit.fit_points(pts, tpl)
     core = pts[P._inliers(pts)]
     stems = P.stem_junctions(core, float(tpl.length_cm))
-    eq1 = P._fit_once(pts, core, P._base_candidates(core, None, float(tpl.length_cm), stems), stems, tpl, None, None,
-                      "levenberg-marquardt", P.STAGE_STEPS, P.FIT_POINTS, 0.0)
+    eq1, _ = P._fit_once(pts, core, P._base_candidates(core, None, float(tpl.length_cm), stems), stems, tpl, None, None,
+                         "levenberg-marquardt", P.STAGE_STEPS, P.FIT_POINTS, 0.0)
     print("truth", truth, "fit", fit.traits.droop_angle_deg, fit.converged, fit.pose["pull_deg"], fit.quality,
           "eq1", eq1.traits.droop_angle_deg, eq1.converged, eq1.quality)
     assert not eq1.converged and eq1.pose["pull_deg"] == 0

@@ -339,13 +339,14 @@ def fit_points(
     core = xyz[_inliers(xyz)]
     stems = stem_junctions(core, L) if base is None else []
     bases = _base_candidates(core, base, L, stems)
-    res = _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_steps, n_points, 0.0)
+    res, track = _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_steps, n_points, 0.0)
     if res.converged or not _reach_past_vertical(res):
         return res
     # a leaf whose tip curls past vertical, back under toward the base, is out of eq. (1)'s
     # reach: fitted again with every joint turning toward a direction PULL_DEG past straight
-    # down (the photo fit's curled-under fit); the better match is the answer
-    other = _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_steps, n_points, math.radians(PULL_DEG))
+    # down (the photo fit's curled-under fit), from the same start; the better match is the answer
+    other, _ = _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_steps, n_points,
+                         math.radians(PULL_DEG), track)
     steps = res.steps + other.steps
     med, med_o = res.quality[0]["median_cm"], other.quality[0]["median_cm"]
     if other.traits is not None and ((other.converged and not res.converged) or med_o <= PULL_BETTER * med):
@@ -369,10 +370,13 @@ def _reach_past_vertical(res) -> bool:
     return bool(down.min() <= HOOK_BONE_DEG)
 
 
-def _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_steps, n_points, pull: float) -> FitResult:
+def _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_steps, n_points, pull: float,
+              track=None) -> tuple[FitResult, tuple]:
     """One fit of the cloud, every joint turning toward a direction ``pull`` (rad) past
-    straight down (0: eq. (1)). ``core`` is the cloud without its scattered outliers,
-    ``bases`` where the base may be, ``stems`` where the stems it shows meet the blade."""
+    straight down (0: eq. (1)), and the track it went on with: ``(start, why undecided)``.
+    ``core`` is the cloud without its scattered outliers, ``bases`` where the base may be,
+    ``stems`` where the stems it shows meet the blade. Given ``track`` (another fit's), the
+    starts are not searched again: that start goes on, with that end."""
     sol = get_solver(solver, max_steps, rtol=CLOUD_TOL, atol=CLOUD_TOL)
     sol1 = get_solver(solver, min(max_steps, STAGE1_STEPS), rtol=CLOUD_TOL, atol=CLOUD_TOL)
     # the pose, the ends and the wilt's start are chosen with eq. (1)'s range (lay0); the later
@@ -393,19 +397,23 @@ def _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_step
         return make_args(layout.arrays, [tg], stage.replace(pull=pull), y_ref=y_ref, base_known=known,
                          robust_px=[robust_cm / POINT_UNIT_CM])
 
-    # stage 0: every start scored in one call; the best of each end and mirror image go on
-    Y, keys = _starts(core, bases, lay0, template, anchor)
-    losses = score_starts(sol, Y, args_for("profile", coarse, lay0))
-    keys = [(k[0], k[1], 0, 0, 0) for k in keys]  # diverse in end and mirror image only
-    Y0 = Y[pick_diverse(losses, keys, N_TRACKS)]
-    steps = 0
     a1 = args_for("profile", coarse, lay0)  # stage 1 is coarse too: the later stages refine
-    Ys, codes, n, loss, _ = solve_stage(sol1, Y0, a1)
-    steps += int(n.sum())
-    best, undecided = _pick_end(sol, lay0, template, Ys, loss, args_for("joints", layout=lay0), stems)
-    if base is not None:
-        undecided = ""  # a given base decides
-    y = Ys[best : best + 1]
+    if track is None:
+        # stage 0: every start scored in one call; the best of each end and mirror image go on
+        Y, keys = _starts(core, bases, lay0, template, anchor)
+        losses = score_starts(sol, Y, a1)
+        keys = [(k[0], k[1], 0, 0, 0) for k in keys]  # diverse in end and mirror image only
+        Y0 = Y[pick_diverse(losses, keys, N_TRACKS)]
+        Ys, codes, n, loss, _ = solve_stage(sol1, Y0, a1)
+        best, undecided = _pick_end(sol, lay0, template, Ys, loss, args_for("joints", layout=lay0), stems)
+        if base is not None:
+            undecided = ""  # a given base decides
+        track = (Y0[best], undecided)
+        y = Ys[best : best + 1]
+    else:
+        undecided = track[1]
+        y, codes, n, loss, _ = solve_stage(sol1, np.asarray(track[0])[None], a1)
+    steps = int(n.sum())
     # the later stages without the points far off the leaf (a stem beside the base, outliers),
     # judged again before the last
     a2 = args_for("joints", _trimmed(sol, lay, template, y[0], args_for("joints")))
@@ -417,7 +425,7 @@ def _fit_once(xyz, core, bases, stems, template, base, weights, solver, max_step
     if undecided:
         res.converged = False
         res.message = "; ".join(m for m in (res.message, undecided) if m)
-    return res
+    return res, track
 
 
 #: Tracks whose stage-1 cost is within this factor of the best explain the points about as well:

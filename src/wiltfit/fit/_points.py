@@ -24,9 +24,10 @@ track about as good with its base there wins.
 
 A leaf curled past vertical. Eq. (1) turns every joint toward straight down, so its chain hangs
 at most vertical. A fit that does not converge and has a midvein bone near vertical is fitted
-again with every joint turning toward a direction 45° past straight down, back toward the base
-(the photo fit's curled-under fit, ``pose["pull_deg"]``); that fit is the answer where it
-converges and the first did not, or its points lie clearly closer.
+again, from its own chosen start and end, with every joint turning toward a direction 45° past
+straight down, back toward the base (the photo fit's curled-under fit, ``pose["pull_deg"]``);
+that fit is the answer where it converges and the first did not, or its points lie clearly
+closer.
 """
 
 from __future__ import annotations

@@ -36,7 +36,13 @@ def main(argv=None):
     ap.add_argument("--px-per-cm", type=float, default=40.0)
     ap.add_argument("--scan-px-per-cm", type=float, default=30.0)
     ap.add_argument("--json", help="write the rows and the summary here")
+    ap.add_argument("--x64", action="store_true",
+                    help="fit in float64, as `wiltfit fit` does (default: JAX's float32, what a notebook gets)")
     a = ap.parse_args(argv)
+    if a.x64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
 
     import wiltfit
     from wiltfit import synth

@@ -285,6 +285,29 @@ def test_eq1_cases_fitted_with_a_scan_template_and_no_base_get_the_traits(scan_t
     assert np.median(drop) <= 0.04
 
 
+#: Seeds 400-405 of wiltfit.synth, first run with this test's thresholds already written.
+CONVERGE_SEEDS = [400, 401, 402, 403, 404, 405]
+
+
+def test_eq1_side_photos_fitted_with_a_rebuilt_template_say_they_converged():
+    """An eq. (1) leaf fitted as a user fits a photo (segmented, the template rebuilt from the
+    rendered scan, the base estimated) converges where its traits are right: the rebuilt
+    template's own venation cannot match a thin edge-on outline to a quarter of its thickness,
+    and that must not flag a good fit. No fit off by more than 5 deg says it converged."""
+    from wiltfit import LeafModel
+
+    ok, err = [], []
+    for seed in CONVERGE_SEEDS:
+        case = synth.make_case(seed, view="side", image_size=(960, 720), px_per_cm=40.0, scan_px_per_cm=30.0)
+        tpl = LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+        fit = fit_photo(case.photo, template=tpl, px_per_cm=case.px_per_cm, view="side")
+        ok.append(fit.converged)
+        err.append(fit.traits.droop_angle_deg - case.truth["traits"]["droop_angle_deg"])
+    print("droop error (deg):", np.round(err, 2), "converged:", ok)
+    assert sum(ok) >= 5
+    assert not any(c and abs(e) > 5.0 for c, e in zip(ok, err))
+
+
 def test_every_step_budget_shares_one_compiled_solve():
     a, b = get_solver("levenberg-marquardt", 30), get_solver("levenberg-marquardt", 60)
     assert a is not b and a.max_steps == 30 and b.max_steps == 60

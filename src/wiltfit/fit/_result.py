@@ -21,8 +21,11 @@ __all__ = ["FitResult", "render_mask", "iou", "fit_quality", "json_safe", "MAX_B
 #: this fraction of the silhouette's mean thickness, or ``MIN_BOUNDARY_PX``, whichever is more,
 #: and at most ``MAX_BOUNDARY_LENGTH`` of the leaf's length in px: tan 2.5°, so that an outline
 #: that far off at the leaf's far end tilts its chord by 2.5°, half of what a fit must not be
-#: off by and still say it converged (5°).
-MAX_BOUNDARY_RATIO = 0.25
+#: off by and still say it converged (5°). The fraction is 0.4: a template rebuilt from a scan
+#: has its own venation and binding, and on a thin leaf seen edge-on (10-25 px) its best match
+#: to an eq. (1) leaf of another venation strays 4-12 px (0.25 flagged 23 of 80 such fits whose
+#: droop was within 3°, 0.4 flags 4).
+MAX_BOUNDARY_RATIO = 0.4
 MAX_BOUNDARY_LENGTH = math.tan(math.radians(2.5))
 #: Below this outline distance (px) a fit is as close as segmentation and rasterising allow.
 MIN_BOUNDARY_PX = 2.0

@@ -32,7 +32,7 @@ from .._errors import WiltfitError
 from ..camera import OrthographicCamera, PinholeCamera, side_camera, top_camera
 from ..residual import ViewTarget
 from ._objective import OUTCOMES, STAGES, get_solver, make_args
-from ._result import FitResult, fit_quality, iou, outline_distance, render_mask
+from ._result import FitResult, boundary_tolerance, fit_quality, iou, outline_distance, render_mask
 from ._starts import candidates, centreline, pick_diverse
 from ._template import N_POSE, OFFSET_PX, Layout, dt_dz
 
@@ -140,7 +140,7 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
     and does not match the photo, also with the joints turning toward a direction past
     vertical (a leaf whose tip curls back under); the better match is the answer."""
     res = _fit_pulled(case, solver, max_steps)
-    if (res.converged or case.pull or all(v.view == "top" for v in case.views)
+    if (_tight(res) or case.pull or all(v.view == "top" for v in case.views)
             or not _droop_of(res) >= HOOK_DROOP_DEG):
         return res
     best, best_gap, steps = res, _outline_gap(res, case.views), res.steps
@@ -152,8 +152,8 @@ def _fit_case(case: _Case, solver, max_steps: int) -> FitResult:
         if not _droop_of(other) >= _droop_of(res) - RIVAL_DROOP_DEG:
             continue
         g = _outline_gap(other, case.views)
-        if (other.converged and not (best.converged and best_gap <= g)) or (
-                not best.converged and g + VISIBLE_PX < best_gap):
+        if (_tight(other) and not (_tight(best) and best_gap <= g)) or (
+                not _tight(best) and g + VISIBLE_PX < best_gap):
             best, best_gap = other, g
     best.steps = steps
     return best
@@ -237,7 +237,7 @@ def _fit_pulled(case: _Case, solver, max_steps: int) -> FitResult:
     if rivals and res.converged:
         res.converged = False
         res.message = "; ".join(m for m in (res.message, rivals) if m)
-    off = any(not q["boundary_px"] <= q["tolerance_px"] for q in res.quality)
+    off = not _within(res, SEARCH_RATIO)
     if off and case.starts is None and any(v.base_from_stem for v in views):
         # The stem's base is only a hint: fitted from it, the leaf's outline is not within
         # tolerance of the photo's (a stem passing behind the blade meets the silhouette away
@@ -291,14 +291,33 @@ def _free_wins(res: FitResult, other: FitResult, gap: float, gap_other: float) -
     undecided."""
     d_res, d_other = _droop_of(res), _droop_of(other)
     if abs(d_other - d_res) <= RIVAL_DROOP_DEG:
-        return bool(other.converged) or gap_other + VISIBLE_PX < gap
+        return _tight(other) or gap_other + VISIBLE_PX < gap
     if gap_other + OVERRULE_PX < gap:
         return True
-    if other.converged:
+    if _tight(other):
         res.message = "; ".join(m for m in (res.message, (
             f"ambiguous: a fit from another base matches about as well (outline {gap_other:.1f} vs {gap:.1f} px) "
             f"with a droop of {d_other:.0f} instead of {d_res:.0f} deg")) if m)
     return False
+
+
+#: The search's own test of a fit, stricter than the verdict's (``MAX_BOUNDARY_RATIO``): a fit
+#: whose outline strays more than this fraction of the silhouette's thickness is tried again
+#: (from every base, past vertical), and only a fit within it counts as a converged rival. A
+#: fit tried again only where the verdict fails missed better fits (a leaf fitted 6 deg off
+#: from its stem's base was accepted where the fit from every base gave 1.6 deg).
+SEARCH_RATIO = 0.25
+
+
+def _within(res: FitResult, ratio: float) -> bool:
+    """Whether every view's outline lies within :func:`boundary_tolerance` of ``ratio``."""
+    return all(q["boundary_px"] <= boundary_tolerance(q["thickness_px"], q["length_px"], ratio) for q in res.quality)
+
+
+def _tight(res: FitResult) -> bool:
+    """Whether ``res`` converged with its outline within the search's tolerance
+    (``SEARCH_RATIO``)."""
+    return bool(res.converged) and _within(res, SEARCH_RATIO)
 
 
 def _droop_of(res: FitResult) -> float:

@@ -84,8 +84,8 @@ def fit_quality(fitted: np.ndarray, target: np.ndarray, *, length_px: float = ma
 
     Returns ``boundary_px`` (the larger of the two directed 90th percentiles of the distance
     from one outline to the other), ``thickness_px`` (the silhouette's area over the length of
-    its skeleton: its mean thickness), ``tolerance_px`` (what a converged fit may not exceed)
-    and ``iou``. ``length_px`` is the leaf's length in the photo's pixels: the tolerance never
+    its skeleton: its mean thickness), ``tolerance_px`` (what a converged fit may not exceed:
+    :func:`boundary_tolerance`), ``length_px`` (the given ``length_px``) and ``iou``. ``length_px`` is the leaf's length in the photo's pixels: the tolerance never
     exceeds ``MAX_BOUNDARY_LENGTH`` of it (a blob is thick, a leaf outline is not that loose).
     """
     from skimage.morphology import skeletonize
@@ -94,9 +94,17 @@ def fit_quality(fitted: np.ndarray, target: np.ndarray, *, length_px: float = ma
     target = np.asarray(target, dtype=bool)
     thick = float(target.sum()) / max(float(skeletonize(target).sum()), 1.0)
     out = dict(iou=iou(fitted, target), thickness_px=thick)
-    out["tolerance_px"] = max(min(MAX_BOUNDARY_RATIO * thick, MAX_BOUNDARY_LENGTH * length_px), MIN_BOUNDARY_PX)
+    out["tolerance_px"] = boundary_tolerance(thick, length_px)
+    out["length_px"] = float(length_px)
     out["boundary_px"] = outline_distance(fitted, target, 90.0)
     return out
+
+
+def boundary_tolerance(thickness_px: float, length_px: float, ratio: float = MAX_BOUNDARY_RATIO) -> float:
+    """What a converged fit's ``boundary_px`` may not exceed: ``ratio`` of the silhouette's mean
+    thickness, at most ``MAX_BOUNDARY_LENGTH`` of the leaf's length and at least
+    ``MIN_BOUNDARY_PX`` (px)."""
+    return max(min(ratio * thickness_px, MAX_BOUNDARY_LENGTH * length_px), MIN_BOUNDARY_PX)
 
 
 def outline_distance(fitted: np.ndarray, target: np.ndarray, q: float = 99.0) -> float:

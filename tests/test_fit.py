@@ -129,8 +129,11 @@ def test_a_fit_from_another_base_replaces_the_stems_only_where_the_photo_prefers
 
     from wiltfit.fit._fit import OVERRULE_PX, RIVAL_DROOP_DEG, VISIBLE_PX, _free_wins
 
-    def fit(droop, converged):
-        return SimpleNamespace(traits=SimpleNamespace(droop_angle_deg=droop), converged=converged, message="")
+    def fit(droop, converged, boundary_px=3.0):
+        # a 20 px thick silhouette of a 400 px leaf: the search's tolerance 5 px, the verdict's 8
+        quality = [dict(boundary_px=boundary_px, thickness_px=20.0, length_px=400.0)]
+        return SimpleNamespace(traits=SimpleNamespace(droop_angle_deg=droop), converged=converged, message="",
+                               quality=quality)
 
     stem = fit(10.7, False)
     assert not _free_wins(stem, fit(-10.8, True), 3.13, 3.12)  # the other end, no better
@@ -142,6 +145,10 @@ def test_a_fit_from_another_base_replaces_the_stems_only_where_the_photo_prefers
     assert _free_wins(fit(10.7, False), fit(10.7 + 0.9 * RIVAL_DROOP_DEG, True), 3.13, 3.5)  # the same shape
     quiet = fit(10.7, False)
     assert not _free_wins(quiet, fit(10.9, False), 3.13, 3.12) and quiet.message == ""
+    # converged by the verdict's tolerance but outside the search's: no converged rival
+    loose = fit(10.7, False)
+    assert not _free_wins(loose, fit(10.9, True, boundary_px=6.0), 3.13, 3.12)
+    assert not _free_wins(loose, fit(-10.8, True, boundary_px=6.0), 3.13, 3.12) and loose.message == ""
 
 
 def test_a_solver_subclass_is_built_per_step_budget_and_shares_the_compiled_programs():

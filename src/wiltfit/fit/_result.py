@@ -24,7 +24,8 @@ __all__ = ["FitResult", "render_mask", "iou", "fit_quality", "json_safe", "MAX_B
 #: off by and still say it converged (5°). The fraction is 0.4: a template rebuilt from a scan
 #: has its own venation and binding, and on a thin leaf seen edge-on (10-25 px) its best match
 #: to an eq. (1) leaf of another venation strays 4-12 px (0.25 flagged 23 of 80 such fits whose
-#: droop was within 3°, 0.4 flags 4).
+#: droop was within 4.6°, 0.4 flags 4). The search keeps its own stricter test
+#: (``wiltfit.fit._fit.SEARCH_RATIO``).
 MAX_BOUNDARY_RATIO = 0.4
 MAX_BOUNDARY_LENGTH = math.tan(math.radians(2.5))
 #: Below this outline distance (px) a fit is as close as segmentation and rasterising allow.

@@ -98,7 +98,7 @@ def _inliers(xyz: np.ndarray, k: int = 8) -> np.ndarray:
     """Points whose ``k``-th neighbour is near (scattered outliers are not)."""
     from scipy.spatial import cKDTree
 
-    d, _ = cKDTree(xyz).query(xyz, k=k + 1)
+    d, _ = cKDTree(xyz).query(xyz, k=k + 1, workers=-1)
     dk = d[:, -1]
     return dk <= 4.0 * np.median(dk) + 1e-12
 
@@ -166,7 +166,7 @@ def _base_candidates(xyz: np.ndarray, base, length_cm: float, junctions=None) ->
         return [(0, np.asarray(base, dtype=float))]
     path = centreline(xyz)
     tree = cKDTree(xyz)
-    count = np.asarray(tree.query_ball_point(path, STEM_RADIUS * length_cm, return_length=True))
+    count = np.asarray(tree.query_ball_point(path, STEM_RADIUS * length_cm, return_length=True, workers=-1))
     wide = count >= STEM_WIDTH * np.percentile(count, 75)
     out = []
     for end, order in enumerate((np.arange(len(path)), np.arange(len(path))[::-1])):
@@ -209,14 +209,16 @@ def stem_junctions(xyz: np.ndarray, length_cm: float, n: int = 1500) -> list[np.
     sub = xyz[even_subset(xyz, n)] if len(xyz) > n else xyz
     # each point's neighbourhood among (a denser even subset of) the cloud, its covariance at
     # once: the sums of the neighbours' coordinates and of their products, as one sparse
-    # product of the (point, neighbour) pairs with each neighbour's values
+    # product of the (point, neighbour) pairs with each neighbour's values (in COO form: a
+    # conversion to CSR, sorting 660,000 pairs, took three times as long as the product)
     dense = xyz[even_subset(xyz, 4 * n)] if len(xyz) > 4 * n else xyz
     pairs = cKDTree(sub).sparse_distance_matrix(cKDTree(dense), STEM_NEIGHBOURS * L, output_type="ndarray")
-    near = coo_matrix((np.ones(len(pairs)), (pairs["i"], pairs["j"])), shape=(len(sub), len(dense))).tocsr()
+    near = coo_matrix((np.ones(len(pairs)), (pairs["i"], pairs["j"])), shape=(len(sub), len(dense)))
     count = np.bincount(pairs["i"], minlength=len(sub))
     per = np.maximum(count, 1)
-    m = (near @ dense) / per[:, None]
-    qq = (near @ (dense[:, :, None] * dense[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3) / per[:, None, None]
+    sums = near @ np.concatenate([dense, (dense[:, :, None] * dense[:, None, :]).reshape(-1, 9)], axis=1)
+    m = sums[:, :3] / per[:, None]
+    qq = sums[:, 3:].reshape(-1, 3, 3) / per[:, None, None]
     ev = np.linalg.eigvalsh(qq - m[:, :, None] * m[:, None, :])
     line = (count >= 5) & (ev[:, 1] < STEM_LINE**2 * np.maximum(ev[:, 2], 1e-30))
     if line.sum() < 5 or (~line).sum() < 5:
@@ -579,7 +581,7 @@ def _finish(sol, lay, template, xyz, anchor, y, code, steps, args, r, J) -> FitR
     from scipy.spatial import cKDTree
 
     samp = np.concatenate([placed, placed[np.asarray(template.faces)].mean(axis=1)])
-    cover = float(np.mean(cKDTree(xyz).query(samp, k=1)[0] <= 2.0 * tol))
+    cover = float(np.mean(cKDTree(xyz).query(samp, k=1, workers=-1)[0] <= 2.0 * tol))
     quality = dict(
         median_cm=med, rms_cm=float(np.sqrt(np.mean(d[inl] ** 2))), p90_cm=float(np.percentile(d, 90)),
         inlier_fraction=float(inl.mean()), coverage=cover, tolerance_cm=tol, n_points=int(len(xyz)),

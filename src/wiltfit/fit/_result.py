@@ -86,8 +86,9 @@ def fit_quality(fitted: np.ndarray, target: np.ndarray, *, length_px: float = ma
     Returns ``boundary_px`` (the larger of the two directed 90th percentiles of the distance
     from one outline to the other), ``thickness_px`` (the silhouette's area over the length of
     its skeleton: its mean thickness), ``tolerance_px`` (what a converged fit may not exceed:
-    :func:`boundary_tolerance`), ``length_px`` (the given ``length_px``) and ``iou``. ``length_px`` is the leaf's length in the photo's pixels: the tolerance never
-    exceeds ``MAX_BOUNDARY_LENGTH`` of it (a blob is thick, a leaf outline is not that loose).
+    :func:`boundary_tolerance`), ``length_px`` and ``iou``. ``length_px`` is the leaf's length
+    in the photo's pixels: the tolerance never exceeds ``MAX_BOUNDARY_LENGTH`` of it (a blob
+    is thick, a leaf outline is not that loose).
     """
     from skimage.morphology import skeletonize
 

@@ -389,6 +389,26 @@ def test_base_and_tip_of_independent_scans_that_once_went_wrong(seed):
     assert np.linalg.norm(tip - case.scan_tip_px) <= 0.05 * length
 
 
+@pytest.mark.parametrize("seed,mirrored", [(2723, True), (2847, True), (5862, False)])
+def test_a_lobed_leaf_wider_than_long_has_its_ends_on_its_mirror_axis(seed, mirrored):
+    """leafgen's lobed leaves 2723 and 2847 are wider than long: their long axis runs from one
+    side lobe to the other, and their base, on a convex edge, is no sinus. Their ends were put on
+    the side lobes (template base 0.7 and 0.5 of the length from the truth) and are now looked for
+    on the mirror axis. Cordate leaf 5862, nearly round, is as symmetric across its long axis
+    (mirror IoU 0.88) as across its width: its ends stay on the long axis, where they were right.
+    """
+    import leafgen
+
+    from wiltfit.segmentation import segment_leaf
+
+    case = leafgen.make_case(seed, view="side", image_size=(320, 240), px_per_cm=10.0)
+    base, tip, info = find_base_tip(segment_leaf(case.scan), case.scan)
+    assert info.get("mirror_axis", False) == mirrored
+    length = np.linalg.norm(case.scan_base_px - case.scan_tip_px)
+    assert np.linalg.norm(base - case.scan_base_px) <= 0.05 * length
+    assert np.linalg.norm(tip - case.scan_tip_px) <= 0.05 * length
+
+
 def test_a_base_deep_in_a_sinus_that_sees_only_its_corner_gets_the_far_tip():
     """leafgen seed 2506's cordate scan: its base, on a petiole stub in the sinus, saw no
     straight line into the blade but to a boundary point 5 px away, which was taken as the tip.

@@ -156,17 +156,34 @@ def _disk(r: int) -> np.ndarray:
     return x * x + y * y <= r * r
 
 
+#: The ends of a leaf whose mirror axis is more than this far from its long axis are looked
+#: for on the mirror axis (deg) ...
+_MIRROR_ACROSS_DEG = 45.0
+#: ... unless the leaf is nearly as symmetric across its long axis too (this mirror IoU or more).
+_MIRROR_ALONG_IOU = 0.8
+
+
+def _mirror_iou(mask: np.ndarray, c: np.ndarray, d: np.ndarray) -> float:
+    """IoU of the mask with its mirror image across the line through ``c`` along ``d``, on a
+    coarse grid (about 160 px across: the axis needs degrees, not pixels)."""
+    h, w = mask.shape
+    step = max(1, int(np.ceil(max(h, w) / 160)))
+    small = mask[::step, ::step]
+    sv, su = np.nonzero(small)
+    q = np.column_stack([su, sv]).astype(np.float64) * step - c
+    refl = 2.0 * np.outer(q @ d, d) - q + c
+    iu = np.round(refl[:, 0] / step).astype(int)
+    iv = np.round(refl[:, 1] / step).astype(int)
+    ok = (iu >= 0) & (iv >= 0) & (iu < small.shape[1]) & (iv < small.shape[0])
+    hit = np.count_nonzero(small[iv[ok], iu[ok]])
+    return hit / (2 * len(q) - hit)
+
+
 def _symmetry_axis(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Centroid and unit direction (u, v) of the mask's best mirror axis."""
     v, u = np.nonzero(mask)
     pts = np.column_stack([u, v]).astype(np.float64)
     c = pts.mean(axis=0)
-    # Work on a coarse grid: the axis needs degrees, not pixels.
-    h, w = mask.shape
-    step = max(1, int(np.ceil(max(h, w) / 160)))
-    small = mask[::step, ::step]
-    sv, su = np.nonzero(small)
-    sp = np.column_stack([su, sv]).astype(np.float64) * step
     cov = np.cov((pts - c).T)
     evals, evecs = np.linalg.eigh(cov)
     major = evecs[:, -1]
@@ -175,13 +192,7 @@ def _symmetry_axis(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     for da in np.radians(np.arange(-90.0, 90.0, 2.0)):
         a = base_angle + da
         d = np.array([np.cos(a), np.sin(a)])
-        q = sp - c
-        refl = 2.0 * np.outer(q @ d, d) - q + c
-        iu = np.round(refl[:, 0] / step).astype(int)
-        iv = np.round(refl[:, 1] / step).astype(int)
-        ok = (iu >= 0) & (iv >= 0) & (iu < small.shape[1]) & (iv < small.shape[0])
-        hit = np.count_nonzero(small[iv[ok], iu[ok]])
-        iou = hit / (2 * len(sp) - hit)
+        iou = _mirror_iou(mask, c, d)
         # Prefer the long axis among near-equal mirrors (a round leaf is symmetric both ways).
         score = iou + 0.02 * abs(np.cos(da))
         if score > best:
@@ -307,6 +318,13 @@ def find_base_tip(
         c = pts.mean(axis=0)
         evals, evecs = np.linalg.eigh(np.cov((pts - c).T))
         d = evecs[:, -1]
+        if (abs(float(d @ d_sym)) < math.cos(math.radians(_MIRROR_ACROSS_DEG))
+                and _mirror_iou(mask, c, d) < _MIRROR_ALONG_IOU):
+            # a leaf mirror-symmetric across its long axis but not along it (a lobed leaf wider
+            # than long, its side lobes farther apart than its base from its tip): its ends lie
+            # on the mirror axis, its midvein, not on the long axis from lobe to lobe
+            d = d_sym
+            info["mirror_axis"] = True
         s = (pts - c) @ d
         lo, hi = float(s.min()), float(s.max())
         length = hi - lo

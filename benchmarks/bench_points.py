@@ -126,7 +126,14 @@ def main(argv=None):
 
     rows, failed = [], []
     for seed in parse_seeds(a.seeds):
-        case, tpl, pts, labels = make_cloud(seed, a.points, a.secondaries)
+        try:
+            case, tpl, pts, labels = make_cloud(seed, a.points, a.secondaries)
+        except wiltfit.WiltfitError as e:  # a scan no template can be built from: a failure
+            failed.append(dict(seed=seed, outline=leafgen.make_case(seed, view="side", image_size=(320, 240),
+                                                                    px_per_cm=10.0).truth["outline"],
+                               message=f"template: {e}"))
+            print(f"seed {seed:5d} {failed[-1]['outline']:10s} NO TEMPLATE: {e}", flush=True)
+            continue
         t0 = time.perf_counter()
         try:
             fit = wiltfit.fit_points(pts, tpl)
@@ -159,7 +166,7 @@ def main(argv=None):
               f"{sec:5.2f} s  {'ok' if row['converged'] else 'NOT CONVERGED: ' + row['message']}"
               + (f"  warm {row['warm_seconds']:.2f} s, scipy {row['scipy_seconds']:.2f} s" if a.scipy else ""), flush=True)
     s = summary(rows)
-    s["refused"] = len(failed)  # counted as failures: not in the distributions above
+    s["refused"] = len(failed)  # counted as failures (no template, or refused): not in the distributions above
     if a.scipy:
         ratio = np.array([r["scipy_seconds"] / r["warm_seconds"] for r in rows])
         s["scipy_over_wiltfit"] = dict(median=float(np.median(ratio)), min=float(ratio.min()), max=float(ratio.max()))

@@ -273,22 +273,25 @@ def test_only_a_clouds_side_veins_may_fold_up():
 
 
 
-def _disc_with_stem(stem: bool, seed: int = 0):
-    """A flat oval blade 10 cm long (points in z = 0, 1 mm noise) with, optionally, a stem: a
-    cylinder 0.1 cm in radius from under the point (2, 0, 0) 6 cm down and back, as a broad
-    leaf's stem passes under its blade."""
+def _disc_with_stem(stem: bool, seed: int = 0, length: float = 10.0, radius: float = 0.1):
+    """A flat oval blade ``length`` cm long (10 cm: 10 x 8 cm; points in z = 0, 1 mm noise)
+    with, optionally, a stem: a cylinder ``radius`` cm in radius from under the point a fifth of
+    the length from the blade's end, 0.6 of the length down and back, as a broad leaf's stem
+    passes under its blade."""
     rng = np.random.default_rng(seed)
     n = 12000
+    k = length / 10.0
     u = rng.uniform(-1, 1, (3 * n, 2))
     u = u[np.sum(u**2, axis=1) <= 1][:n]
-    blade = np.column_stack([5.0 + 5.0 * u[:, 0], 4.0 * u[:, 1], np.zeros(len(u))])
+    blade = np.column_stack([k * (5.0 + 5.0 * u[:, 0]), k * 4.0 * u[:, 1], np.zeros(len(u))])
     parts = [blade]
     if stem:
         d = np.array([-math.sin(0.3), 0.0, -math.cos(0.3)])
-        t = rng.uniform(0.0, 6.0, 800)
+        t = rng.uniform(0.0, 6.0 * k, 800)
         ph = rng.uniform(0.0, 2 * math.pi, 800)
         e1, e2 = np.array([0.0, 1.0, 0.0]), np.cross(d, [0.0, 1.0, 0.0])
-        parts.append(np.array([2.0, 0.0, 0.0]) + t[:, None] * d + 0.1 * (np.cos(ph)[:, None] * e1 + np.sin(ph)[:, None] * e2))
+        parts.append(np.array([2.0 * k, 0.0, 0.0]) + t[:, None] * d
+                     + radius * (np.cos(ph)[:, None] * e1 + np.sin(ph)[:, None] * e2))
     pts = np.concatenate(parts)
     return pts + rng.normal(0.0, 0.1, pts.shape)
 
@@ -304,6 +307,20 @@ def test_stem_junctions_find_where_a_stem_meets_the_blade_and_nothing_without_on
     ends = _base_candidates(pts, None, 10.0)
     assert any(e == 2 and np.linalg.norm(p - [2.0, 0.0, 0.0]) < 1.0 for e, p in ends)
     assert stem_junctions(_disc_with_stem(stem=False), 10.0) == []
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_thick_stem_of_a_small_leaf_is_followed_to_the_blade(seed):
+    """A 7 cm leaf's stem 0.1 cm in radius, with 1 mm noise: in a neighbourhood a tenth of the
+    length across, the stem is hardly longer than it is thick, and its spread ratio flickers about
+    ``STEM_LINE`` along it (0.33-0.41 on leafgen cloud 5763, whose junction was put 3.6 cm down
+    the stem, where a stretch of it looked like blade; here 1-3.6 cm down). The run goes on
+    through points under ``STEM_LINE_GROW`` to where the blade starts."""
+    from wiltfit.fit._points import stem_junctions
+
+    found = stem_junctions(_disc_with_stem(stem=True, seed=seed, length=7.0, radius=0.1), 7.0)
+    assert len(found) >= 1
+    assert min(np.linalg.norm(p - [1.4, 0.0, 0.0]) for p in found) < 0.7  # a tenth of the length
 
 
 def test_a_cloud_that_shows_its_stem_is_fitted_from_where_the_stem_meets_the_blade():

@@ -186,6 +186,9 @@ def _base_candidates(xyz: np.ndarray, base, length_cm: float, junctions=None) ->
 #: about 1; its margin's a half disc, about 0.5) ...
 STEM_NEIGHBOURS = 0.1
 STEM_LINE = 0.35
+#: ... and the run goes on through points under this (a thick stem of a small leaf, its
+#: neighbourhood hardly longer than it is thick, flickers about ``STEM_LINE``)
+STEM_LINE_GROW = 0.45
 #: ... in a connected run at least this fraction of the leaf's length across; at most
 #: ``STEM_RUNS`` of them (the most points) are taken.
 STEM_RUN = 0.1
@@ -220,10 +223,12 @@ def stem_junctions(xyz: np.ndarray, length_cm: float, n: int = 1500) -> list[np.
     m = sums[:, :3] / per[:, None]
     qq = sums[:, 3:].reshape(-1, 3, 3) / per[:, None, None]
     ev = np.linalg.eigvalsh(qq - m[:, :, None] * m[:, None, :])
-    line = (count >= 5) & (ev[:, 1] < STEM_LINE**2 * np.maximum(ev[:, 2], 1e-30))
-    if line.sum() < 5 or (~line).sum() < 5:
+    spread = np.maximum(ev[:, 2], 1e-30)
+    seed = (count >= 5) & (ev[:, 1] < STEM_LINE**2 * spread)
+    line = (count >= 5) & (ev[:, 1] < max(STEM_LINE, STEM_LINE_GROW) ** 2 * spread)
+    if seed.sum() < 5 or (~line).sum() < 5:
         return []
-    thin, blade = sub[line], sub[~line]
+    thin, blade, seed = sub[line], sub[~line], seed[line]
     ij = cKDTree(thin).query_pairs(0.05 * L, output_type="ndarray")
     nc, lab = connected_components(
         coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(len(thin), len(thin))), directed=False
@@ -232,7 +237,7 @@ def stem_junctions(xyz: np.ndarray, length_cm: float, n: int = 1500) -> list[np.
     runs = []
     for c in range(nc):
         p = thin[lab == c]
-        if len(p) < 5 or float(np.linalg.norm(np.ptp(p, axis=0))) < STEM_RUN * L:
+        if np.count_nonzero(seed[lab == c]) < 5 or float(np.linalg.norm(np.ptp(p, axis=0))) < STEM_RUN * L:
             continue
         c0 = p.mean(axis=0)
         ax = np.linalg.eigh(np.cov((p - c0).T))[1][:, -1]

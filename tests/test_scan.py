@@ -409,6 +409,29 @@ def test_a_lobed_leaf_wider_than_long_has_its_ends_on_its_mirror_axis(seed, mirr
     assert np.linalg.norm(tip - case.scan_tip_px) <= 0.05 * length
 
 
+@pytest.mark.parametrize("seed", [6000, 6228])
+def test_a_centreline_that_grazes_the_margin_at_an_end_is_kept_on_the_blade(seed):
+    """leafgen scans 6000 (scan01) and 6228 (lanceolate): the blade's centreline, found on a
+    coarse grid, left the outline's polygon by half a pixel next to the base or the tip, and no
+    template could be built ("outline midvein leaves the leaf blade"). Its points are now pulled
+    onto the blade and a segment that still leaves it goes round by the margin's corners."""
+    import leafgen
+    import shapely
+
+    import wiltfit
+
+    case = leafgen.make_case(seed, view="side", image_size=(320, 240), px_per_cm=10.0)
+    tpl = template_from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+    length = np.linalg.norm(case.scan_base_px - case.scan_tip_px)
+    assert np.linalg.norm(np.asarray(tpl.base_px) - case.scan_base_px) <= 0.05 * length
+    assert np.linalg.norm(np.asarray(tpl.tip_px) - case.scan_tip_px) <= 0.05 * length
+    o = tpl.outline
+    scale = float(np.ptp(o.polygon(), axis=0).max())
+    assert shapely.Polygon(o.polygon()).buffer(1e-6 * scale).covers(shapely.LineString(o.midvein))
+    model = wiltfit.LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm)
+    assert len(model.vertices) > 100
+
+
 def test_a_base_deep_in_a_sinus_that_sees_only_its_corner_gets_the_far_tip():
     """leafgen seed 2506's cordate scan: its base, on a petiole stub in the sinus, saw no
     straight line into the blade but to a boundary point 5 px away, which was taken as the tip.

@@ -970,14 +970,69 @@ def _outline_from_ring(cont, ib, it, s, n_points, midvein_points, name, blade=No
         if poly.geom_type != "Polygon":
             poly = max(getattr(poly, "geoms", [poly]), key=lambda g: g.area)
     mid = _midvein(left, right, length, midvein_points, poly)
-    if blade is not None and not poly.buffer(1e-6 * length).covers(shapely.LineString(mid)):
+    grown = poly.buffer(1e-6 * length)
+    if blade is not None and not grown.covers(shapely.LineString(mid)):
         mid = _centreline(blade, frame, midvein_points, poly)
+        if not grown.covers(shapely.LineString(mid)):
+            # the centreline, found on a coarse grid, leaves the outline's polygon (its corners
+            # kept within 0.75 px) by a pixel or less, at an end: kept on it
+            mid = _kept_inside(mid, poly, midvein_points, 0.05 / s)
     outline = Outline(left, right, mid, name=name)
     try:
         outline.validate()
     except WiltfitError as e:
         raise WiltfitError(f"could not make an outline from the scan: {e}") from None
     return outline, base_px, tip_px
+
+
+def _kept_inside(mid: np.ndarray, poly, m: int, eps: float) -> np.ndarray:
+    """A polyline from the base to the tip (its ends on the margin) kept on the polygon ``poly``:
+    each inner point outside ``poly`` shrunk by ``eps`` moves to the nearest point of that, and
+    each segment that still leaves ``poly`` is replaced by the shortest path on it between the
+    segment's ends, through the polygon's corners near them; then ``m`` points along the result
+    that keep on the blade (:func:`wiltfit.venation.joints_along`), or the result itself where
+    they do not."""
+    import shapely
+    from scipy.sparse.csgraph import shortest_path
+    from shapely.ops import nearest_points
+
+    from .venation import joints_along
+
+    grown = poly.buffer(1e-6 * max(float(np.ptp(mid, axis=0).max()), 1e-300))
+    inner = poly.buffer(-eps)
+    mid = np.array(mid, float)
+    if not inner.is_empty:
+        for i in range(1, len(mid) - 1):
+            q = shapely.Point(mid[i])
+            if not inner.covers(q):
+                mid[i] = nearest_points(inner, q)[0].coords[0]
+    ring = np.asarray(poly.exterior.coords)[:-1]
+    out = [mid[0]]
+    for a, b in zip(mid[:-1], mid[1:]):
+        if not grown.covers(shapely.LineString([a, b])):
+            r = 2.0 * float(np.linalg.norm(b - a))
+            near = ring[(np.linalg.norm(ring - a, axis=1) < r) | (np.linalg.norm(ring - b, axis=1) < r)]
+            near = near[np.argsort(np.minimum(np.linalg.norm(near - a, axis=1), np.linalg.norm(near - b, axis=1)))[:40]]
+            nodes = np.vstack([a, near, b])
+            k = len(nodes)
+            w = np.zeros((k, k))
+            for u in range(k):
+                for v in range(u + 1, k):
+                    d = float(np.linalg.norm(nodes[u] - nodes[v]))
+                    if d > 0 and grown.covers(shapely.LineString([nodes[u], nodes[v]])):
+                        w[u, v] = w[v, u] = d
+            dist, pred = shortest_path(w, directed=False, indices=0, return_predecessors=True)
+            if np.isfinite(dist[k - 1]):
+                path, v = [], int(pred[k - 1])
+                while v > 0:
+                    path.append(nodes[v])
+                    v = int(pred[v])
+                out.extend(path[::-1])
+        out.append(b)
+    pts = np.array(out)
+    even = joints_along(pts, m - 1, poly)
+    even[0], even[-1] = pts[0], pts[-1]
+    return even if grown.covers(shapely.LineString(even)) else pts
 
 
 class _Frame:

@@ -126,6 +126,7 @@ def main(argv=None):
             continue
         r = dict(seed=seed, converged=bool(fit.converged), boundary_px=fit.boundary_px,
                  tolerance_px=min(q["tolerance_px"] for q in fit.quality), iou=fit.iou, seconds=sec,
+                 scale=float(fit.pose["scale"]), pull_deg=float(fit.pose.get("pull_deg", 0.0)),
                  truth_droop_deg=case.truth["droop_angle_deg"], outline=case.truth["outline"], **errors(case, fit))
         rows.append(r)
         print(f"seed {seed:5d} {r['outline']:>12s} truth droop {r['truth_droop_deg']:6.1f}  droop err {r['droop_err_deg']:+6.2f} deg"

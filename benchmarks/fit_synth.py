@@ -64,6 +64,7 @@ def main(argv=None):
             continue
         r = dict(seed=seed, converged=bool(fit.converged), message=fit.message, iou=fit.iou, seconds=sec,
                  boundary_px=fit.boundary_px, tolerance_px=min(q["tolerance_px"] for q in fit.quality),
+                 scale=float(fit.pose["scale"]), pull_deg=float(fit.pose.get("pull_deg", 0.0)),
                  truth_droop_deg=tr["droop_angle_deg"],
                  droop_err_deg=fit.traits.droop_angle_deg - tr["droop_angle_deg"],
                  tip_drop_err=(fit.traits.tip_drop_cm - tr["tip_drop_cm"]) / L)

@@ -181,9 +181,10 @@ def test_independent_clouds_give_finite_traits_near_the_truth(held_out):
     assert np.median(d) <= 10.0, d
 
 
-@pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 5700-5729 "
-                   "(held out) measured droop |error| median 0.86 deg, p90 3.6 deg, max 9.1 deg; tip drop median 1.6 % "
-                   "of the length; vein droop median 3.1 deg; RMS 1.7x the noise (median), 7.8x (max)",
+@pytest.mark.xfail(reason="the point-cloud targets are not met yet: benchmarks/bench_points.py --seeds 6300-6329 "
+                   "(held out) measured droop |error| median 1.17 deg, p90 7.2 deg, max 17.8 deg; tip drop median 2.0 % "
+                   "of the length; RMS 1.95x the noise (median), 14.6x (max), on 29 clouds (6323, whose template builds "
+                   "since, 4.9 deg)",
                    strict=False)
 def test_independent_clouds_meet_the_targets(held_out):
     d = np.abs([r["droop_err_deg"] for r in held_out])

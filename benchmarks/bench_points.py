@@ -52,11 +52,17 @@ def droop_deg(d) -> float:
     return math.degrees(math.atan2(-d[2], math.hypot(d[0], d[1])))
 
 
-def make_cloud(seed: int, n: int = 20000, secondaries: int | None = None):
-    """``(case, template, points, labels)`` of one held-out or tuning seed."""
+def make_case(seed: int):
+    """leafgen's case of one cloud seed (its flat scan, 3D leaf and truth)."""
+    return leafgen.make_case(seed, view="side", image_size=(320, 240), px_per_cm=10.0)
+
+
+def make_cloud(seed: int, n: int = 20000, secondaries: int | None = None, case=None):
+    """``(case, template, points, labels)`` of one held-out or tuning seed (``case``: its
+    :func:`make_case`, when it is at hand)."""
     import wiltfit
 
-    case = leafgen.make_case(seed, view="side", image_size=(320, 240), px_per_cm=10.0)
+    case = make_case(seed) if case is None else case
     kw = {} if secondaries is None else dict(venation_kw=dict(secondaries_per_side=secondaries))
     tpl = wiltfit.LeafModel.from_scan(case.scan, px_per_cm=case.scan_px_per_cm, **kw)
     pts, labels = leafgen.sample_points(case, n, noise_cm=NOISE_CM, return_labels=True)
@@ -126,12 +132,11 @@ def main(argv=None):
 
     rows, failed = [], []
     for seed in parse_seeds(a.seeds):
+        case = make_case(seed)
         try:
-            case, tpl, pts, labels = make_cloud(seed, a.points, a.secondaries)
+            case, tpl, pts, labels = make_cloud(seed, a.points, a.secondaries, case=case)
         except wiltfit.WiltfitError as e:  # a scan no template can be built from: a failure
-            failed.append(dict(seed=seed, outline=leafgen.make_case(seed, view="side", image_size=(320, 240),
-                                                                    px_per_cm=10.0).truth["outline"],
-                               message=f"template: {e}"))
+            failed.append(dict(seed=seed, outline=case.truth["outline"], message=f"template: {e}"))
             print(f"seed {seed:5d} {failed[-1]['outline']:10s} NO TEMPLATE: {e}", flush=True)
             continue
         t0 = time.perf_counter()

@@ -163,14 +163,21 @@ _MIRROR_ACROSS_DEG = 45.0
 _MIRROR_ALONG_IOU = 0.8
 
 
-def _mirror_iou(mask: np.ndarray, c: np.ndarray, d: np.ndarray) -> float:
-    """IoU of the mask with its mirror image across the line through ``c`` along ``d``, on a
-    coarse grid (about 160 px across: the axis needs degrees, not pixels)."""
+def _mirror_grid(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """The mask on a coarse grid (about 160 px across: a mirror axis needs degrees, not pixels):
+    ``(small, points, step)``, ``points`` its pixels' (u, v) in the mask's pixels."""
     h, w = mask.shape
     step = max(1, int(np.ceil(max(h, w) / 160)))
     small = mask[::step, ::step]
     sv, su = np.nonzero(small)
-    q = np.column_stack([su, sv]).astype(np.float64) * step - c
+    return small, np.column_stack([su, sv]).astype(np.float64) * step, step
+
+
+def _mirror_iou(mask: np.ndarray, c: np.ndarray, d: np.ndarray, grid=None) -> float:
+    """IoU of the mask with its mirror image across the line through ``c`` along ``d``, on
+    :func:`_mirror_grid` (``grid``, when it is at hand)."""
+    small, sp, step = _mirror_grid(mask) if grid is None else grid
+    q = sp - c
     refl = 2.0 * np.outer(q @ d, d) - q + c
     iu = np.round(refl[:, 0] / step).astype(int)
     iv = np.round(refl[:, 1] / step).astype(int)
@@ -184,6 +191,7 @@ def _symmetry_axis(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     v, u = np.nonzero(mask)
     pts = np.column_stack([u, v]).astype(np.float64)
     c = pts.mean(axis=0)
+    grid = _mirror_grid(mask)
     cov = np.cov((pts - c).T)
     evals, evecs = np.linalg.eigh(cov)
     major = evecs[:, -1]
@@ -192,7 +200,7 @@ def _symmetry_axis(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     for da in np.radians(np.arange(-90.0, 90.0, 2.0)):
         a = base_angle + da
         d = np.array([np.cos(a), np.sin(a)])
-        iou = _mirror_iou(mask, c, d)
+        iou = _mirror_iou(mask, c, d, grid)
         # Prefer the long axis among near-equal mirrors (a round leaf is symmetric both ways).
         score = iou + 0.02 * abs(np.cos(da))
         if score > best:

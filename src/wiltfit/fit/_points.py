@@ -225,7 +225,7 @@ def stem_junctions(xyz: np.ndarray, length_cm: float, n: int = 1500) -> list[np.
     ev = np.linalg.eigvalsh(qq - m[:, :, None] * m[:, None, :])
     spread = np.maximum(ev[:, 2], 1e-30)
     seed = (count >= 5) & (ev[:, 1] < STEM_LINE**2 * spread)
-    line = (count >= 5) & (ev[:, 1] < max(STEM_LINE, STEM_LINE_GROW) ** 2 * spread)
+    line = (count >= 5) & (ev[:, 1] < STEM_LINE_GROW**2 * spread)
     if seed.sum() < 5 or (~line).sum() < 5:
         return []
     thin, blade, seed = sub[line], sub[~line], seed[line]

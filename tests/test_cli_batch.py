@@ -169,6 +169,7 @@ def test_a_rerun_of_a_finished_batch_fits_nothing(bad_rows_run, monkeypatch):
         raise AssertionError("a row was fitted again")
 
     monkeypatch.setattr(wiltfit.fit, "fit_photo", no_fit)
+    monkeypatch.setattr(wiltfit.fit, "fit_views", no_fit)
     monkeypatch.setattr(wiltfit.fit, "fit_series", no_fit)
     before = {k: v["finished"] for k, v in _records(bad_rows_run.out).items()}
     assert _run(["-q", "batch", str(bad_rows_run.manifest), "--out", str(bad_rows_run.out)]) == 3
@@ -178,15 +179,17 @@ def test_a_rerun_of_a_finished_batch_fits_nothing(bad_rows_run, monkeypatch):
 
 # ----------------------------------------------------------------------------- plumbing, fit stubbed
 def _stub_fit(calls: list):
-    """A stand-in for wiltfit.fit.fit_photo that returns at once (these tests are about records
-    and reruns, not the fit); it keeps the scale of every call in ``calls``."""
+    """A stand-in for wiltfit.fit.fit_views (what a batch calls on each row's photo, segmented)
+    that returns at once (these tests are about records and reruns, not the fit); it keeps the
+    scale of every call in ``calls``."""
     from wiltfit.traits import leaf_traits
 
-    def fit_photo(photo, *, template, px_per_cm, base=None, view="side", **kw):
-        calls.append(px_per_cm)
+    def fit_views(views, template, **kw):
+        (v,) = views
+        calls.append(float(v.camera.px_per_cm))
         converged = True
         traits = leaf_traits(np.asarray(template.mesh.vertices), template)
-        mask = np.zeros(photo.shape[:2], bool)
+        mask = np.zeros(v.mask.shape, bool)
         mask[40:60, 30:120] = True
         summary = {"traits": traits.as_dict(), "iou": 0.9, "t": [0.0] * template.n_joints, "converged": converged}
         return SimpleNamespace(
@@ -195,7 +198,7 @@ def _stub_fit(calls: list):
             as_dict=lambda: dict(summary),
         )
 
-    return fit_photo
+    return fit_views
 
 
 @pytest.fixture
@@ -203,7 +206,7 @@ def stubbed(monkeypatch, leaf, tmp_path):
     import wiltfit.fit
 
     calls = []
-    monkeypatch.setattr(wiltfit.fit, "fit_photo", _stub_fit(calls))
+    monkeypatch.setattr(wiltfit.fit, "fit_views", _stub_fit(calls))
     rows = _good_rows(leaf, tmp_path, ["a", "b", "c"]) + [["gone.png", "cucumber", leaf.length_cm, leaf.px_per_cm]]
     header = ["photo", "preset", "length_cm", "px_per_cm"]
     return SimpleNamespace(calls=calls, rows=rows, header=header, manifest=_write_manifest(tmp_path / "m.csv", header, rows))
@@ -238,6 +241,53 @@ def test_without_out_the_table_comes_back_and_nothing_is_written(stubbed, tmp_pa
     assert list(df.columns[:3]) == ["id", "status", "message"] and len(df) == 4
     assert df["tip_drop_cm"].dtype == float and np.isnan(df.loc[3, "tip_drop_cm"])
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def _table_without_times(path: Path) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "fit_seconds"} for r in _read_table(path)]
+
+
+def test_rows_fitted_while_the_next_photo_is_read_give_the_same_table(stubbed, tmp_path, monkeypatch):
+    from wiltfit import fit_manifest
+    from wiltfit.batch import _work
+
+    tables = {}
+    for overlap in (False, True):
+        monkeypatch.setattr(_work, "OVERLAP", overlap)
+        out = tmp_path / f"out_{overlap}"
+        fit_manifest(stubbed.manifest, out, progress=False, chunk_size=4)
+        tables[overlap] = _table_without_times(out / "traits.csv")
+        assert sorted(_records(out)) == ["a", "b", "c", "gone"] and _hidden(out) == []
+        for name in "abc":
+            assert {p.name for p in (out / name).iterdir()} == {"fit.json", "overlay.png", "leaf.glb", "row.json"}
+    assert tables[True] == tables[False] and len(stubbed.calls) == 6
+
+
+def test_an_interrupt_during_a_fit_leaves_the_rows_before_it_complete(monkeypatch, leaf, tmp_path):
+    import wiltfit.fit
+    from wiltfit import fit_manifest
+
+    calls = []
+    stub = _stub_fit(calls)
+
+    def interrupted(views, template, **kw):
+        if len(calls) == 2:  # the third row: Ctrl-C while it is fitted
+            raise KeyboardInterrupt
+        return stub(views, template, **kw)
+
+    monkeypatch.setattr(wiltfit.fit, "fit_views", interrupted)
+    rows = _good_rows(leaf, tmp_path, ["a", "b", "c", "d"])
+    manifest = _write_manifest(tmp_path / "m.csv", ["photo", "preset", "length_cm", "px_per_cm"], rows)
+    out = tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt):
+        fit_manifest(manifest, out, progress=False, chunk_size=4)
+    # the second row's folder was being written while the third was fitted: it is complete
+    assert sorted(_records(out)) == ["a", "b"] and _hidden(out) == []
+    for name in "ab":
+        assert {p.name for p in (out / name).iterdir()} == {"fit.json", "overlay.png", "leaf.glb", "row.json"}
+    monkeypatch.setattr(wiltfit.fit, "fit_views", stub)
+    df = fit_manifest(manifest, out, progress=False, chunk_size=4)
+    assert list(df["status"]) == ["fitted"] * 4 and len(calls) == 4  # c and d only, once each
 
 
 def test_an_out_folder_of_another_manifest_is_refused(stubbed, tmp_path, capsys):

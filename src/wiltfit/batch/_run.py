@@ -42,6 +42,10 @@ CONNECT_TIMEOUT = "20s"
 SOLVERS = ("levenberg-marquardt", "dogleg", "gauss-newton", "bfgs")
 
 
+#: Threads that build a local batch's templates (to find their size buckets).
+BUCKET_THREADS = min(os.cpu_count() or 1, 4)
+
+
 class _InProcess:
     """Chunks run here, one after the other."""
 
@@ -55,7 +59,17 @@ class _InProcess:
         return False
 
     def buckets(self, specs, cache: bool) -> list:
-        return [bucket_of(s, cache) for s in specs]
+        # every template is built here to find its bucket: BUCKET_THREADS at once (a build is
+        # NumPy, OpenCV and SciPy work that leaves the GIL for much of its time)
+        if BUCKET_THREADS < 2 or len(specs) < 2:
+            return [bucket_of(s, cache) for s in specs]
+        from concurrent.futures import ThreadPoolExecutor
+
+        from ._work import _prepare_process
+
+        _prepare_process(cache)
+        with ThreadPoolExecutor(max_workers=BUCKET_THREADS, thread_name_prefix="wiltfit-buckets") as pool:
+            return list(pool.map(lambda s: bucket_of(s, cache), specs))
 
     def run(self, chunks, opt: Options, on_rows) -> Iterator[tuple[list, list | BaseException]]:
         for chunk in chunks:

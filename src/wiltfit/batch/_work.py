@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -139,6 +140,7 @@ _TEMPLATE_CACHE = 16
 #: the objects kept above were too few for a batch of many templates (0.6-0.9 s a build).
 _TEMPLATE_BYTES_MAX = 256 * 2**20
 _PICKLED: "OrderedDict[TemplateSpec, bytes]" = OrderedDict()
+_TEMPLATE_LOCK = threading.RLock()
 
 
 def _prepare_process(cache: bool) -> None:
@@ -158,16 +160,20 @@ def _prepare_process(cache: bool) -> None:
 
 
 def _template(spec: TemplateSpec):
-    """The template's LeafModel, built once per process (the last few kept)."""
-    tpl = _TEMPLATES.get(spec)
-    if tpl is not None:
-        _TEMPLATES.move_to_end(spec)
-        return tpl
+    """The template's LeafModel, built once per process (the last few kept). Threads may call
+    it at once (a row's helper thread, the bucket threads, a Dask worker's threads): the kept
+    templates are looked up and stored under a lock, a new one is built outside it."""
     import pickle
 
-    data = _PICKLED.get(spec)
+    with _TEMPLATE_LOCK:
+        tpl = _TEMPLATES.get(spec)
+        if tpl is not None:
+            _TEMPLATES.move_to_end(spec)
+            return tpl
+        data = _PICKLED.get(spec)
+        if data is not None:
+            _PICKLED.move_to_end(spec)
     if data is not None:
-        _PICKLED.move_to_end(spec)
         return _keep(spec, pickle.loads(data))
     from .._cache import cached_template
     from ..images import load_image
@@ -181,19 +187,24 @@ def _template(spec: TemplateSpec):
     else:
         tpl = cached_template(preset=spec.source, length_cm=spec.scale)
     try:
-        _PICKLED[spec] = pickle.dumps(tpl, protocol=pickle.HIGHEST_PROTOCOL)
+        data = pickle.dumps(tpl, protocol=pickle.HIGHEST_PROTOCOL)
     except Exception:  # noqa: BLE001 -- a speed-up only
         log.debug("template %s not kept pickled", spec, exc_info=True)
-    while _PICKLED and sum(len(b) for b in _PICKLED.values()) > _TEMPLATE_BYTES_MAX:
-        _PICKLED.popitem(last=False)
+        data = None
+    with _TEMPLATE_LOCK:
+        if data is not None:
+            _PICKLED[spec] = data
+        while _PICKLED and sum(len(b) for b in _PICKLED.values()) > _TEMPLATE_BYTES_MAX:
+            _PICKLED.popitem(last=False)
     return _keep(spec, tpl)
 
 
 def _keep(spec: TemplateSpec, tpl):
     """``tpl``, kept among the last ``_TEMPLATE_CACHE`` templates used."""
-    _TEMPLATES[spec] = tpl
-    while len(_TEMPLATES) > _TEMPLATE_CACHE:
-        _TEMPLATES.popitem(last=False)
+    with _TEMPLATE_LOCK:
+        _TEMPLATES[spec] = tpl
+        while len(_TEMPLATES) > _TEMPLATE_CACHE:
+            _TEMPLATES.popitem(last=False)
     return tpl
 
 
@@ -216,31 +227,133 @@ def bucket_of(spec: TemplateSpec, cache: bool) -> tuple:
         return ("error", f"unexpected {type(e).__name__}: {one_line(e)}")
 
 
+#: Rows of photos are fitted in a pipeline: while this thread fits one row, a helper thread
+#: reads and segments the next row's photo and writes the last row's folder (its figure, GLB
+#: and record). A fit keeps about 1.4 of 2 cores busy; the segmentation and the figure fill
+#: the rest. False fits and writes each row in turn.
+OVERLAP = True
+
+
 def fit_chunk(units: Sequence[Unit], opt: Options, on_rows: Callable[[int], None] | None = None) -> list[dict]:
     """Fit a chunk (units of one size bucket) and write each row's folder; the records."""
     _prepare_process(opt.cache)
-    out = []
-    for u in units:
-        out += _fit_unit(u, opt)
-        if on_rows is not None:
-            on_rows(len(u.rows))
+    if not OVERLAP or len(units) < 2:
+        out = []
+        for u in units:
+            out += _fit_prepared(u, _prepared(u, opt), opt)()
+            if on_rows is not None:
+                on_rows(len(u.rows))
+        return out
+    from concurrent.futures import ThreadPoolExecutor
+
+    out: list[dict] = []
+    # one helper thread: its tasks run in the order given (the next row's photo, then the
+    # last row's folder), so a row's folder is written while the row after it is fitted
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wiltfit-rows")
+    try:
+        ahead = pool.submit(_prepared, units[0], opt)
+        writing = None
+        for i, u in enumerate(units):
+            prep = ahead.result()
+            if i + 1 < len(units):
+                ahead = pool.submit(_prepared, units[i + 1], opt)
+            finish = _fit_prepared(u, prep, opt)
+            if writing is not None:
+                out += _landed(writing, on_rows)
+            writing = (pool.submit(finish), len(u.rows))
+        out += _landed(writing, on_rows)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     return out
 
 
-def _fit_unit(u: Unit, opt: Options) -> list[dict]:
-    if opt.out is not None:
-        folders = [Path(opt.out) / r.id for r in u.rows]
-        recs = [read_record(f) for f in folders]
-        if all(is_done(rec, r, u.series, opt, f) for rec, r, f in zip(recs, u.rows, folders)):
-            return recs  # done already (this task runs again after its worker died)
+def _landed(writing, on_rows) -> list[dict]:
+    future, n = writing
+    recs = future.result()
+    if on_rows is not None:
+        on_rows(n)
+    return recs
+
+
+@dataclass
+class _Prepared:
+    """A unit made ready by the helper thread: its records where it is done already or failed
+    before its fit, else its template and (for a single photo) the photo and its view."""
+
+    records: list | None = None
+    template: Any = None
+    photo: Any = None
+    view: Any = None
+    seconds: float = 0.0
+
+
+def _prepared(u: Unit, opt: Options) -> _Prepared:
+    done = _done_records(u, opt)
+    if done is not None:
+        return _Prepared(records=done)
     try:
         template = _template(u.rows[0].template)
     except WiltfitError as e:
-        return [store(opt, r, make_record(r, "error", f"template: {one_line(e)}", series=u.series, run=opt.run)) for r in u.rows]
+        return _Prepared(records=[_template_error(r, u, opt, e) for r in u.rows])
+    if u.series is not None or u.rows[0].is_points:
+        return _Prepared(template=template)  # fitted as before, in the fitting thread
+    from ..fit import photo_view
+
+    row = u.rows[0]
+    try:
+        photo = _load_photo(row)
+        t0 = time.perf_counter()
+        view = photo_view(photo, px_per_cm=row.px_per_cm, base=row.base, view=row.view)
+        return _Prepared(template=template, photo=photo, view=view, seconds=time.perf_counter() - t0)
+    except WiltfitError as e:
+        return _Prepared(records=[store(opt, row, make_record(row, "error", one_line(e), series=None, run=opt.run))])
+    except Exception as e:  # noqa: BLE001 - one row's failure does not end the batch
+        return _Prepared(records=[store(opt, row, make_record(row, "error", _unexpected(e, row), series=None, run=opt.run))])
+
+
+def _fit_prepared(u: Unit, prep: _Prepared, opt: Options) -> Callable[[], list[dict]]:
+    """Fit a prepared unit in this thread; what writes its folders and gives its records."""
+    if prep.records is not None:
+        return lambda: prep.records
+    if prep.view is None:  # a series or a point cloud: fitted and written here, as before
+        recs = _fit_template(u, prep.template, opt)
+        return lambda: recs
+    import wiltfit.fit
+
+    row = u.rows[0]
+    try:
+        t0 = time.perf_counter()
+        res = wiltfit.fit.fit_views([prep.view], prep.template, solver=opt.solver)
+        seconds = prep.seconds + time.perf_counter() - t0
+    except WiltfitError as e:
+        rec = make_record(row, "error", one_line(e), series=None, run=opt.run)
+    except Exception as e:  # noqa: BLE001
+        rec = make_record(row, "error", _unexpected(e, row), series=None, run=opt.run)
+    else:
+        return lambda: [_store_fit(opt, row, res, prep.photo, seconds, None)]
+    return lambda: [store(opt, row, rec)]
+
+
+def _done_records(u: Unit, opt: Options) -> list[dict] | None:
+    """The unit's records where all its rows are done already (this task runs again after its
+    worker died), else None."""
+    if opt.out is None:
+        return None
+    folders = [Path(opt.out) / r.id for r in u.rows]
+    recs = [read_record(f) for f in folders]
+    if all(is_done(rec, r, u.series, opt, f) for rec, r, f in zip(recs, u.rows, folders)):
+        return recs
+    return None
+
+
+def _template_error(r: ManifestRow, u: Unit, opt: Options, e: WiltfitError) -> dict:
+    return store(opt, r, make_record(r, "error", f"template: {one_line(e)}", series=u.series, run=opt.run))
+
+
+def _fit_template(u: Unit, template, opt: Options) -> list[dict]:
+    """A series or a point cloud's row, fitted and written."""
     if u.series is None:
-        if u.rows[0].is_points:
-            return [_fit_cloud(u.rows[0], template, opt)]
-        return [_fit_single(u.rows[0], template, opt)]
+        return [_fit_cloud(u.rows[0], template, opt)]
     return _fit_frames(u, template, opt)
 
 
@@ -257,23 +370,6 @@ def _load_photo(row: ManifestRow):
     if row.base is not None and not (0 <= row.base[0] < W and 0 <= row.base[1] < H):
         raise WiltfitError(f"base {row.cell('base')} lies outside the photo ({W}x{H} px)")
     return photo
-
-
-def _fit_single(row: ManifestRow, template, opt: Options) -> dict:
-    import wiltfit.fit
-
-    try:
-        photo = _load_photo(row)
-        t0 = time.perf_counter()
-        res = wiltfit.fit.fit_photo(
-            photo, template=template, px_per_cm=row.px_per_cm, base=row.base, view=row.view, solver=opt.solver
-        )
-        seconds = time.perf_counter() - t0
-    except WiltfitError as e:
-        return store(opt, row, make_record(row, "error", one_line(e), series=None, run=opt.run))
-    except Exception as e:  # noqa: BLE001 - one row's failure does not end the batch
-        return store(opt, row, make_record(row, "error", _unexpected(e, row), series=None, run=opt.run))
-    return _store_fit(opt, row, res, photo, seconds, None)
 
 
 def _fit_cloud(row: ManifestRow, template, opt: Options) -> dict:

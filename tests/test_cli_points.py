@@ -267,15 +267,17 @@ def test_a_photo_still_needs_its_scale(leaf, tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- a batch of clouds and photos
-def _stub_fit_photo(calls: list):
-    """A stand-in for wiltfit.fit.fit_photo that returns at once: the photo row is there for the
-    batch's plumbing, not for the photo fit."""
+def _stub_fit_views(calls: list):
+    """A stand-in for wiltfit.fit.fit_views (what a batch calls on a photo's row, segmented)
+    that returns at once: the photo row is there for the batch's plumbing, not for the photo
+    fit."""
     from wiltfit.traits import leaf_traits
 
-    def fit_photo(photo, *, template, px_per_cm, base=None, view="side", **kw):
-        calls.append(px_per_cm)
+    def fit_views(views, template, **kw):
+        (v,) = views
+        calls.append(float(v.camera.px_per_cm))
         traits = leaf_traits(np.asarray(template.mesh.vertices), template)
-        mask = np.zeros(photo.shape[:2], bool)
+        mask = np.zeros(v.mask.shape, bool)
         mask[40:60, 30:120] = True
         summary = {"traits": traits.as_dict(), "iou": 0.9, "t": [0.0] * template.n_joints, "converged": True}
         return SimpleNamespace(
@@ -283,7 +285,7 @@ def _stub_fit_photo(calls: list):
             target_masks=[mask], boundary_px=1.0, mesh=template.mesh, as_dict=lambda: dict(summary),
         )
 
-    return fit_photo
+    return fit_views
 
 
 def _read_table(path) -> list[dict]:
@@ -328,7 +330,7 @@ def batch_run(leaf, bad_files, cache_dir, tmp_path_factory):
     before = jax.config.jax_compilation_cache_dir
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("WILTFIT_CACHE_DIR", str(cache_dir))
-        mp.setattr(wiltfit.fit, "fit_photo", _stub_fit_photo(calls))
+        mp.setattr(wiltfit.fit, "fit_views", _stub_fit_views(calls))
         t0 = time.perf_counter()
         rc = _run(["-q", "batch", str(manifest), "--out", str(out)])
         seconds = time.perf_counter() - t0
@@ -385,6 +387,7 @@ def test_a_rerun_of_the_batch_fits_nothing(batch_run, monkeypatch):
         raise AssertionError("a row was fitted again")
 
     monkeypatch.setattr(wiltfit.fit, "fit_photo", no_fit)
+    monkeypatch.setattr(wiltfit.fit, "fit_views", no_fit)
     monkeypatch.setattr(wiltfit.fit, "fit_points", no_fit)
     records = {p.parent.name: json.loads(p.read_text())["finished"] for p in batch_run.out.glob("*/row.json")}
     assert _run(["-q", "batch", str(batch_run.manifest), "--out", str(batch_run.out)]) == 3

@@ -17,8 +17,12 @@ Prints, all measured in this run:
   each, which makes every leaf compile its solver again as a per-template compile would;
 - ``wiltfit fit`` in a new process on the first preset row and the first scan row, with an
   empty cache folder and then ``--cli-runs`` times with it warm; ``--cli-baseline SRC`` (another
-  checkout's ``src/``) alternates that code's runs with these, for a ratio measured side by side.
-  ``--cli-only`` skips the batch.
+  checkout's ``src/``) alternates that code's runs with these, for a ratio measured side by side;
+  ``--cli-only`` skips the batch;
+- ``--overlap-runs K``: once compiled, the whole batch again 2K times into fresh folders, with
+  its rows fitted one after the other (``batch._work.OVERLAP`` off) and overlapped (a helper
+  thread reading the next photo and writing the last folder) alternating, and whether the two
+  tables agree but for ``fit_seconds``.
 """
 
 from __future__ import annotations
@@ -132,6 +136,8 @@ def main(argv=None):
     ap.add_argument("--cli-only", action="store_true", help="only the wiltfit fit subprocess timings")
     ap.add_argument("--cli-runs", type=int, default=3, help="wiltfit fit runs with a warm cache")
     ap.add_argument("--cli-baseline", metavar="SRC", help="another checkout's src/ to alternate with")
+    ap.add_argument("--overlap-runs", type=int, default=0, metavar="K",
+                    help="after the batch, K runs each with the rows overlapped and not, alternating")
     a = ap.parse_args(argv)
     W, H = (int(x) for x in a.size.split("x"))
 
@@ -163,6 +169,9 @@ def main(argv=None):
           f"{compiles.since(before)}; statuses {df['status'].value_counts().to_dict()}")
     print(f"  fit_seconds per row: {', '.join(f'{i}: {x:.1f}' for i, x in zip(df['id'], df['fit_seconds']))}")
 
+    if a.overlap_runs:
+        _overlap_runs(manifests, work, a.overlap_runs, df)
+
     # ---- baseline: a compile for every leaf
     k = min(a.baseline_rows, len(rows))
     per = []
@@ -183,6 +192,34 @@ def main(argv=None):
     # ---- wiltfit fit in a new process, cold and warm cache
     if not a.no_cli:
         _cli_timings(rows, work, a.cli_runs, a.cli_baseline)
+
+
+def _overlap_runs(manifests, work: Path, k: int, first) -> None:
+    """The batch again, compiled, ``k`` times with ``OVERLAP`` off and on in turn."""
+    import pandas as pd
+
+    import wiltfit
+    from wiltfit.batch import _work
+
+    keep = _work.OVERLAP
+    times = {False: [], True: []}
+    same = True
+    cols = [c for c in first.columns if c != "fit_seconds"]
+    try:
+        for i in range(k):
+            for overlap in (False, True):
+                _work.OVERLAP = overlap
+                t0 = time.perf_counter()
+                df = pd.concat([wiltfit.fit_manifest(m, work / f"overlap_{overlap}_{i}_{m.stem}", cache=False, progress=False)
+                                for m in manifests], ignore_index=True)
+                times[overlap].append(time.perf_counter() - t0)
+                same = same and df[cols].equals(first[cols])
+                print(f"  rows {'overlapped' if overlap else 'one after the other'}: {times[overlap][-1]:.1f} s", flush=True)
+    finally:
+        _work.OVERLAP = keep
+    ratios = [a / b for a, b in zip(times[False], times[True])]
+    print(f"overlapped rows: {sum(times[False]) / sum(times[True]):.2f}x in all "
+          f"({min(ratios):.2f}-{max(ratios):.2f}x a pair); tables the same but for fit_seconds: {same}")
 
 
 def _cli_timings(rows, work: Path, runs: int, baseline: str | None) -> None:

@@ -294,7 +294,9 @@ def _prepared(u: Unit, opt: Options) -> _Prepared:
     try:
         template = _template(u.rows[0].template)
     except WiltfitError as e:
-        return _Prepared(records=[_template_error(r, u, opt, e) for r in u.rows])
+        return _Prepared(records=[
+            store(opt, r, make_record(r, "error", f"template: {one_line(e)}", series=u.series, run=opt.run)) for r in u.rows
+        ])
     if u.series is not None or u.rows[0].is_points:
         return _Prepared(template=template)  # fitted as before, in the fitting thread
     from ..fit import photo_view
@@ -305,10 +307,8 @@ def _prepared(u: Unit, opt: Options) -> _Prepared:
         t0 = time.perf_counter()
         view = photo_view(photo, px_per_cm=row.px_per_cm, base=row.base, view=row.view)
         return _Prepared(template=template, photo=photo, view=view, seconds=time.perf_counter() - t0)
-    except WiltfitError as e:
-        return _Prepared(records=[store(opt, row, make_record(row, "error", one_line(e), series=None, run=opt.run))])
     except Exception as e:  # noqa: BLE001 - one row's failure does not end the batch
-        return _Prepared(records=[store(opt, row, make_record(row, "error", _unexpected(e, row), series=None, run=opt.run))])
+        return _Prepared(records=[store(opt, row, make_record(row, "error", _failure(e, row), series=None, run=opt.run))])
 
 
 def _fit_prepared(u: Unit, prep: _Prepared, opt: Options) -> Callable[[], list[dict]]:
@@ -325,10 +325,8 @@ def _fit_prepared(u: Unit, prep: _Prepared, opt: Options) -> Callable[[], list[d
         t0 = time.perf_counter()
         res = wiltfit.fit.fit_views([prep.view], prep.template, solver=opt.solver)
         seconds = prep.seconds + time.perf_counter() - t0
-    except WiltfitError as e:
-        rec = make_record(row, "error", one_line(e), series=None, run=opt.run)
-    except Exception as e:  # noqa: BLE001
-        rec = make_record(row, "error", _unexpected(e, row), series=None, run=opt.run)
+    except Exception as e:  # noqa: BLE001 - one row's failure does not end the batch
+        rec = make_record(row, "error", _failure(e, row), series=None, run=opt.run)
     else:
         return lambda: [_store_fit(opt, row, res, prep.photo, seconds, None)]
     return lambda: [store(opt, row, rec)]
@@ -346,10 +344,6 @@ def _done_records(u: Unit, opt: Options) -> list[dict] | None:
     return None
 
 
-def _template_error(r: ManifestRow, u: Unit, opt: Options, e: WiltfitError) -> dict:
-    return store(opt, r, make_record(r, "error", f"template: {one_line(e)}", series=u.series, run=opt.run))
-
-
 def _fit_template(u: Unit, template, opt: Options) -> list[dict]:
     """A series or a point cloud's row, fitted and written."""
     if u.series is None:
@@ -357,7 +351,11 @@ def _fit_template(u: Unit, template, opt: Options) -> list[dict]:
     return _fit_frames(u, template, opt)
 
 
-def _unexpected(e: Exception, row: ManifestRow) -> str:
+def _failure(e: Exception, row: ManifestRow) -> str:
+    """A row's one-line error: a WiltfitError's own message, anything else as unexpected (its
+    traceback in the debug log)."""
+    if isinstance(e, WiltfitError):
+        return one_line(e)
     log.debug("row %s (%s) failed", row.id, row.source, exc_info=True)
     return f"unexpected {type(e).__name__}: {one_line(e)}"
 
@@ -386,10 +384,8 @@ def _fit_cloud(row: ManifestRow, template, opt: Options) -> dict:
         t0 = time.perf_counter()
         res = wiltfit.fit.fit_points(cloud, template, base=row.base_xyz, solver=opt.solver)
         seconds = time.perf_counter() - t0
-    except WiltfitError as e:
-        return store(opt, row, make_record(row, "error", one_line(e), series=None, run=opt.run))
     except Exception as e:  # noqa: BLE001 - one row's failure does not end the batch
-        return store(opt, row, make_record(row, "error", _unexpected(e, row), series=None, run=opt.run))
+        return store(opt, row, make_record(row, "error", _failure(e, row), series=None, run=opt.run))
     return _store_fit(opt, row, res, (cloud, n_read), seconds, None)
 
 
@@ -404,19 +400,15 @@ def _fit_frames(u: Unit, template, opt: Options) -> list[dict]:
         try:
             photo = _load_photo(r)
             good.append((r, photo, photo_view(photo, px_per_cm=r.px_per_cm, base=r.base, view=r.view)))
-        except WiltfitError as e:
-            recs[r.id] = store(opt, r, make_record(r, "error", one_line(e), series=u.series, run=opt.run))
         except Exception as e:  # noqa: BLE001
-            recs[r.id] = store(opt, r, make_record(r, "error", _unexpected(e, r), series=u.series, run=opt.run))
+            recs[r.id] = store(opt, r, make_record(r, "error", _failure(e, r), series=u.series, run=opt.run))
     if good:
         t0 = time.perf_counter()
         try:
             results = wiltfit.fit.fit_series([[v] for _, _, v in good], template, solver=opt.solver)
             failure = None
-        except WiltfitError as e:
-            failure = one_line(e)
         except Exception as e:  # noqa: BLE001
-            failure = _unexpected(e, good[0][0])
+            failure = _failure(e, good[0][0])
         seconds = (time.perf_counter() - t0) / len(good)  # a series' time, shared among its frames
         for k, (r, photo, _) in enumerate(good):
             if failure is not None:
